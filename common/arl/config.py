@@ -1,0 +1,58 @@
+"""The ARL hyperparameters: who acts, for how long, and the alternating phase schedule."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+
+@dataclass
+class ARLConfig:
+    """Algorithm 1 of the paper.
+
+    adversary:
+        ``"sac"`` a learning adversary (ASAC); ``"random"`` a uniformly random adversary (the RA
+        baseline); ``"none"`` no adversary at all (plain SAC; same as ``adversary_horizon: 0``).
+    adversary_horizon:
+        ``H_A``, the adversary's steps from a reset state before the protagonist takes over.
+        It may not exceed the env's horizon (the env's clock runs during the adversary's steps too).
+    adversary_episodes:
+        ``K_A``, episodes per iteration in which only the adversary learns (the protagonist collects).
+        A non-learning adversary has nothing to learn: use 0 with ``random`` and ``none``.
+    protagonist_episodes:
+        ``K_P``, episodes per iteration in which only the protagonist learns (the adversary collects).
+    iterations:
+        ``N``, the number of (adversary phase, protagonist phase) iterations.
+    """
+
+    adversary: Literal["sac", "random", "none"] = "sac"
+    adversary_horizon: int = 100
+    adversary_episodes: int = 10
+    protagonist_episodes: int = 10
+    iterations: int = 50
+
+    def validate(self) -> list[str]:
+        errors = []
+        if self.adversary_horizon < 0:
+            errors.append(f"adversary_horizon: must be 0 or more, got {self.adversary_horizon}")
+        if self.adversary == "none" and self.adversary_horizon != 0:
+            errors.append("adversary_horizon: must be 0 when adversary is 'none'")
+        if self.adversary != "none" and self.adversary_horizon == 0:
+            errors.append(f"adversary_horizon: a '{self.adversary}' adversary needs at least 1 step "
+                          "(use adversary: none for plain SAC)")
+        if self.adversary_episodes < 0:
+            errors.append(f"adversary_episodes: must be 0 or more, got {self.adversary_episodes}")
+        if self.adversary == "sac" and self.adversary_episodes == 0:
+            errors.append("adversary_episodes: a learning adversary needs at least 1 episode per iteration")
+        if self.adversary != "sac" and self.adversary_episodes != 0:
+            errors.append(f"adversary_episodes: a '{self.adversary}' adversary does not learn; set 0 "
+                          "(its episodes would only delay the protagonist)")
+        if self.protagonist_episodes < 1:
+            errors.append(f"protagonist_episodes: must be at least 1, got {self.protagonist_episodes}")
+        if self.iterations < 1:
+            errors.append(f"iterations: must be at least 1, got {self.iterations}")
+        return errors
+
+    @property
+    def total_episodes(self) -> int:
+        return self.iterations * (self.adversary_episodes + self.protagonist_episodes)
