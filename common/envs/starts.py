@@ -8,7 +8,8 @@ them. Every environment this project trains exposes them the same way, through g
     a state drawn from the reset distribution ``mu_R`` (the maze: one cell near the goal; disentangle:
     the 4 training starts).
 ``options={"start": "eval"}``
-    a state drawn from the test distribution (the maze: uniform over every free cell; disentangle: the
+    a state drawn from the test distribution (the maze: uniform over every free cell but the goal; disentangle:
+    the
     4 test starts).
 ``options={"start": "current"}``
     keep the physical state and restart the episode clock. This is the ARL hand-over: the adversary
@@ -21,7 +22,7 @@ and two methods, reached through wrappers with ``env.get_wrapper_attr(name)``:
 
 ``eval_starts() -> list``
     a finite, deterministic list of explicit starts that covers the test distribution (the maze: the
-    centre of every free cell; disentangle: the 4 test starts). Evaluation runs one episode from each.
+    centre of every free cell but the goal; disentangle: the 4 test starts). Evaluation runs one episode from each.
 ``horizon: int``
     the number of steps of one episode from a start (``H_P``); the env truncates after it.
 
