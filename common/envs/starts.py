@@ -8,9 +8,8 @@ them. Every environment this project trains exposes them the same way, through g
     a state drawn from the reset distribution ``mu_R`` (the maze: one cell near the goal; disentangle:
     the 4 training starts).
 ``options={"start": "eval"}``
-    a state drawn from the test distribution (the maze: uniform over every free cell but the goal; disentangle:
-    the
-    4 test starts).
+    a state drawn from the test distribution (the maze: uniform over every free cell but the goal;
+    disentangle: the 4 test starts).
 ``options={"start": "current"}``
     keep the physical state and restart the episode clock. This is the ARL hand-over: the adversary
     acts ``H_A`` steps, then the protagonist gets a fresh horizon of ``H_P`` steps from wherever the
