@@ -1,0 +1,105 @@
+"""One ARL episode on the real maze: who acts when, what each transition carries, and the edge cases."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from common.arl.episode import ADVERSARY, PROTAGONIST, random_policy, run_episode, to_env_action
+from common.envs.factory import EnvConfig, make_env
+
+# The goal is two cells left of the reset cell along a corridor; the corridor goes on to the right.
+CORRIDOR = ["#######",
+            "#G.S..#",
+            "#######"]
+
+
+def _maze(horizon: int = 10) -> gym.Env:
+    return make_env(EnvConfig(id="arl/ContinuousMaze-v0", kwargs={"layout": CORRIDOR, "horizon": horizon}))
+
+
+def _const(action):
+    return lambda _obs: np.array(action, dtype=np.float32)
+
+
+class Recorder:
+    def __init__(self):
+        self.rows = []
+
+    def __call__(self, role, obs, action, reward, next_obs, terminated, truncated):
+        self.rows.append((role, np.array(obs), np.array(action), reward, np.array(next_obs), terminated, truncated))
+
+
+def test_the_adversary_acts_first_then_the_protagonist_gets_a_fresh_horizon():
+    env = _maze(horizon=6)
+    sink = Recorder()
+    # The adversary walks right, away from the goal, for 3 steps; the protagonist stands still.
+    result = run_episode(env, _const([0.0, 0.0]), _const([0.5, 0.0]), adversary_horizon=3,
+                         value=lambda obs: float(obs[0]), sink=sink, seed=1)
+    roles = [r[0] for r in sink.rows]
+    assert roles == [ADVERSARY] * 3 + [PROTAGONIST] * 6  # the full horizon after the hand-over
+    adv = sink.rows[:3]
+    assert [r[5] for r in adv] == [False, False, False]  # never terminal
+    assert [r[6] for r in adv] == [False, False, True]  # its horizon's end is a truncation
+    for row in adv:  # reward -V_P(s') at collection time
+        assert row[3] == pytest.approx(-float(row[4][0]))
+    # the protagonist starts where the adversary left the system (no reset)
+    np.testing.assert_array_equal(sink.rows[3][1], adv[-1][4])
+    assert adv[-1][4][0] == pytest.approx(adv[0][1][0] + 1.5, abs=1e-5)
+    prot = sink.rows[3:]
+    assert [r[6] for r in prot] == [False] * 5 + [True]
+    assert result.adversary_steps == 3 and result.protagonist_steps == 6
+    assert result.protagonist_return == pytest.approx(sum(r[3] for r in prot))
+    assert result.adversary_return == pytest.approx(sum(r[3] for r in adv))
+    assert not result.success and not result.ended_by_adversary
+    env.close()
+
+
+def test_an_adversary_that_reaches_the_goal_ends_the_episode_and_pays_for_it():
+    env = _maze()
+    sink = Recorder()
+    result = run_episode(env, _const([0.0, 0.0]), _const([-1.0, 0.0]), adversary_horizon=5,
+                         value=lambda obs: 0.0, sink=sink, seed=0)
+    assert [r[0] for r in sink.rows] == [ADVERSARY, ADVERSARY]  # two cells to the goal
+    last = sink.rows[-1]
+    assert last[5] is True and last[6] is False
+    assert last[3] == pytest.approx(-1.0)  # -|goal reward|
+    assert result.ended_by_adversary and result.protagonist_steps == 0 and not result.success
+    env.close()
+
+
+def test_the_protagonist_alone_solves_from_the_start_and_reports_success():
+    env = _maze()
+    sink = Recorder()
+    result = run_episode(env, _const([-1.0, 0.0]), sink=sink, seed=0)
+    assert [r[0] for r in sink.rows] == [PROTAGONIST] * 2
+    assert sink.rows[-1][5] is True and sink.rows[-1][3] == pytest.approx(1.0)
+    assert result.success and result.adversary_steps == 0
+    env.close()
+
+
+def test_explicit_starts_and_the_horizon_check():
+    env = _maze(horizon=5)
+    sink = Recorder()
+    result = run_episode(env, _const([0.0, 0.0]), start=(5.5, 1.5), sink=sink)
+    np.testing.assert_allclose(sink.rows[0][1], [5.5, 1.5])
+    assert result.protagonist_steps == 5 and not result.success
+    result = run_episode(env, _const([-1.0, 0.0]), start=(5.5, 1.5))
+    assert result.protagonist_steps == 4 and result.success  # 4 cells from the goal
+    with pytest.raises(ValueError, match="exceeds the env's horizon"):
+        run_episode(env, _const([0, 0]), _const([0, 0]), adversary_horizon=6)
+    with pytest.raises(ValueError, match="needs an adversary policy"):
+        run_episode(env, _const([0, 0]), None, adversary_horizon=2)
+    env.close()
+
+
+def test_policy_actions_map_onto_the_env_box():
+    space = gym.spaces.Box(low=np.array([0.0, -2.0], np.float32), high=np.array([1.0, 2.0], np.float32))
+    np.testing.assert_allclose(to_env_action(np.array([-1.0, 1.0]), space), [0.0, 2.0])
+    np.testing.assert_allclose(to_env_action(np.array([0.0, 0.0]), space), [0.5, 0.0])
+    np.testing.assert_allclose(to_env_action(np.array([5.0, -7.0]), space), [1.0, -2.0])  # clipped
+    policy = random_policy(3, np.random.default_rng(0))
+    actions = np.array([policy(None) for _ in range(500)])
+    assert actions.shape == (500, 3) and actions.min() >= -1 and actions.max() <= 1
+    assert actions.min() < -0.95 and actions.max() > 0.95
