@@ -6,7 +6,14 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-from common.arl.episode import ADVERSARY, PROTAGONIST, random_policy, run_episode, to_env_action
+from common.arl.episode import (
+    ADVERSARY,
+    PROTAGONIST,
+    adversary_stored_reward,
+    random_policy,
+    run_episode,
+    to_env_action,
+)
 from common.envs.factory import EnvConfig, make_env
 
 # The goal is two cells left of the reset cell along a corridor; the corridor goes on to the right.
@@ -42,8 +49,9 @@ def test_the_adversary_acts_first_then_the_protagonist_gets_a_fresh_horizon():
     adv = sink.rows[:3]
     assert [r[5] for r in adv] == [False, False, False]  # never terminal
     assert [r[6] for r in adv] == [False, False, True]  # its horizon's end is a truncation
-    for row in adv:  # reward -V_P(s') at collection time
-        assert row[3] == pytest.approx(-float(row[4][0]))
+    assert [r[3] for r in adv] == [0.0, 0.0, 0.0]  # only c travels; the learner adds -V_P(s')
+    # the episode's adversary return is -V_P(s') at collection time
+    assert result.adversary_return == pytest.approx(-sum(float(r[4][0]) for r in adv))
     # the protagonist starts where the adversary left the system (no reset)
     np.testing.assert_array_equal(sink.rows[3][1], adv[-1][4])
     assert adv[-1][4][0] == pytest.approx(adv[0][1][0] + 1.5, abs=1e-5)
@@ -51,22 +59,28 @@ def test_the_adversary_acts_first_then_the_protagonist_gets_a_fresh_horizon():
     assert [r[6] for r in prot] == [False] * 5 + [True]
     assert result.adversary_steps == 3 and result.protagonist_steps == 6
     assert result.protagonist_return == pytest.approx(sum(r[3] for r in prot))
-    assert result.adversary_return == pytest.approx(sum(r[3] for r in adv))
     assert not result.success and not result.ended_by_adversary
     env.close()
 
 
-def test_an_adversary_that_reaches_the_goal_ends_the_episode_and_pays_for_it():
+def test_an_adversary_that_reaches_the_goal_ends_the_episode_as_a_truncation():
     env = _maze()
     sink = Recorder()
     result = run_episode(env, _const([0.0, 0.0]), _const([-1.0, 0.0]), adversary_horizon=5,
-                         value=lambda obs: 0.0, sink=sink, seed=0)
+                         value=lambda obs: 0.75, sink=sink, seed=0)
     assert [r[0] for r in sink.rows] == [ADVERSARY, ADVERSARY]  # two cells to the goal
     last = sink.rows[-1]
-    assert last[5] is True and last[6] is False
-    assert last[3] == pytest.approx(-1.0)  # -|goal reward|
+    assert last[5] is False and last[6] is True  # bootstrapped: no escape from -V_P by ending early
+    assert last[3] == 0.0  # a success is no failure: c = 0
+    assert result.adversary_return == pytest.approx(-1.5)
     assert result.ended_by_adversary and result.protagonist_steps == 0 and not result.success
     env.close()
+
+
+def test_the_adversary_pays_for_a_failure_it_causes():
+    assert adversary_stored_reward(-12.5, terminated=True, success=False) == -12.5  # a collision
+    assert adversary_stored_reward(1.0, terminated=True, success=True) == 0.0  # the goal
+    assert adversary_stored_reward(-0.01, terminated=False, success=False) == 0.0  # an ordinary step
 
 
 def test_the_protagonist_alone_solves_from_the_start_and_reports_success():

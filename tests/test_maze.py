@@ -297,12 +297,12 @@ def test_move_penalty_grows_with_the_action():
         _, reward, terminated, truncated, info = at(env, 3.5, 3.5).step(a)
         assert not (terminated or truncated or info["success"])
         rewards.append(reward)
-    assert rewards[0] == pytest.approx(-0.01)
-    assert rewards[3] == pytest.approx(-0.02) == rewards[4]  # both full speed
+    assert rewards[0] == pytest.approx(-0.04)
+    assert rewards[3] == pytest.approx(-0.05) == rewards[4]  # both full speed
     assert rewards[0] > rewards[1] > rewards[2] > rewards[3]
     # The penalty is for the commanded move: a blocked move costs what a free one does.
     _, blocked, *_ = at(env, 1.5, 1.5).step((-1, 0))
-    assert env.position == (1.5, 1.5) and blocked == pytest.approx(-0.02)
+    assert env.position == (1.5, 1.5) and blocked == pytest.approx(-0.05)
 
 
 def test_reaching_the_goal_terminates_with_the_goal_reward():
@@ -317,7 +317,7 @@ def test_default_goal_reward_and_no_success_elsewhere():
     env = ContinuousMaze()
     at(env, 3.5, 1.5)  # (1, 3), two cells right of the goal (1, 1)
     _, reward, terminated, _, info = env.step((-1, 0))
-    assert (reward, terminated, info["success"]) == (pytest.approx(-0.02), False, False)
+    assert (reward, terminated, info["success"]) == (pytest.approx(-0.05), False, False)
     _, reward, terminated, _, info = env.step((-1, 0))
     assert (reward, terminated, info["success"]) == (1.0, True, True)
 

@@ -7,16 +7,18 @@ Rules, chosen here and documented in ``docs/algorithm.md``:
 
 - Policies act in ``[-1, 1]^d``; :func:`to_env_action` maps that onto the env's box. Transitions store
   the policy-space action.
-- The adversary's transitions are stored with ``terminated`` and ``truncated`` as its own MDP sees them:
-  its last step is ``truncated`` (its horizon ran out, the state goes on), never terminal.
-- Their reward is ``-V_P(s')``. The learner recomputes it when it samples (``V_P`` keeps changing while the
-  data sits in the replay buffer); the value stored here is the one at collection time, for reports.
-- If the adversary's step reaches a terminal state of the task (the maze's goal, a collision in
-  disentangling), the episode ends there, and the protagonist does not act. That transition is
-  terminal for the adversary with the reward ``-|r|`` (``r`` the task's reward of that step): reaching
-  the goal spends the episode on a start the protagonist has already solved, and a collision spends it
-  on an unsafe, useless state; either way the adversary failed to produce a hard start, so it is
-  penalised by the size of the task's terminal reward, and never paid for crashing the robot.
+- The adversary's reward is ``r_A = -V_P(s') + c``. The learner recomputes ``-V_P(s')`` whenever it
+  samples (``V_P`` keeps changing while the data sits in the replay buffer), so the transition handed to
+  the sink carries only ``c`` (:func:`adversary_stored_reward`); the full reward at collection time goes
+  into the episode's ``adversary_return``, for reports. ``c`` is 0, except when the adversary's step
+  ends the task in failure (a terminal step without success: a collision in disentangling): then ``c``
+  is that step's task reward, so the adversary pays what the crash would cost the protagonist and is never paid for it.
+- The adversary's transitions are never terminal for the adversary: its MDP has a fixed horizon, and
+  a task terminal it reaches (the maze's goal, a collision) ends the episode but is stored as a
+  truncation (bootstrapped). Were it terminal, ending the episode early would be a way to escape the
+  negative rewards ``-V_P`` of the states that follow, and an adversary learns within a few updates
+  to drive into the goal. Its last step within ``H_A`` is a truncation too.
+- When the adversary's step reaches a task terminal, the protagonist does not act in that episode.
 - The protagonist then acts from the adversary's last state with a fresh horizon, through
   ``reset(options={"start": "current"})`` (no physical reset), on the task's own reward.
 """
@@ -42,6 +44,9 @@ ValueFn = Callable[[np.ndarray], float]
 
 
 class Sink(Protocol):
+    """Receives each transition as it happens. For the adversary, ``reward`` is the part ``c`` that is
+    stored (:func:`adversary_stored_reward`); the learner adds ``-V_P(s')`` when it samples."""
+
     def __call__(self, role: str, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray,
                  terminated: bool, truncated: bool) -> None: ...
 
@@ -57,6 +62,11 @@ class EpisodeResult:
     protagonist_return: float
     success: bool
     ended_by_adversary: bool
+
+
+def adversary_stored_reward(task_reward: float, terminated: bool, success: bool) -> float:
+    """The part ``c`` of the adversary's reward ``-V_P(s') + c`` that travels with its transition."""
+    return float(task_reward) if terminated and not success else 0.0
 
 
 def to_env_action(action: np.ndarray, space: gym.spaces.Box) -> np.ndarray:
@@ -100,20 +110,18 @@ def run_episode(
     for t in range(adversary_horizon):
         assert adversary is not None
         action = np.asarray(adversary(obs), dtype=np.float32)
-        next_obs, reward, terminated, truncated, _info = env.step(to_env_action(action, space))
+        next_obs, reward, terminated, truncated, info = env.step(to_env_action(action, space))
         adv_steps += 1
-        if terminated:
-            adv_reward = -abs(float(reward))
-        else:
-            adv_reward = -float(value(next_obs)) if value is not None else 0.0
+        extra = adversary_stored_reward(float(reward), bool(terminated), bool(info.get("success", False)))
+        adv_reward = extra - (float(value(next_obs)) if value is not None else 0.0)
         adv_return += adv_reward
-        last = t == adversary_horizon - 1
+        ends = bool(terminated) or t == adversary_horizon - 1
         if sink is not None:
-            sink(ADVERSARY, obs, action, adv_reward, next_obs, bool(terminated), bool(last and not terminated))
+            sink(ADVERSARY, obs, action, extra, next_obs, False, ends)
         obs = next_obs
         if terminated:
             return EpisodeResult(start, adv_steps, 0, adv_return, 0.0, False, True)
-        if truncated and not last:
+        if truncated and not ends:
             raise RuntimeError("the env truncated during the adversary's steps; its horizon is too short")
 
     if adversary_horizon > 0:

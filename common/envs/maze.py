@@ -33,7 +33,9 @@ Dynamics
 Reward and episode
     Ending a step in the goal cell gives ``goal_reward`` (default +1) and terminates the episode with
     ``info["success"] = True``. Any other step costs ``step_penalty + move_penalty * |a|`` (defaults
-    0.01 and 0.01, ``|a|`` the norm of the capped action, so between -0.01 and -0.02 a step). After
+    0.04 and 0.01, ``|a|`` the norm of the capped action, so between -0.04 and -0.05 a step: the scale
+    of the paper's maze, whose SAC baseline's mean return of -3.47 at 27 % success means about -0.05 a
+    failed step; smaller penalties leave SAC's entropy bonus to dominate the reward). After
     ``horizon`` steps (default 100) the episode is truncated (``truncated`` is False on a step that
     terminates). Stepping on after the end keeps working (the env keeps its own clock and reports
     truncation again), which the ARL hand-over never needs but does not break.
@@ -134,7 +136,7 @@ class MazeConfig:
     layout: list[str] | str = field(default_factory=lambda: list(DEFAULT_LAYOUT))
     reset_cell: tuple[int, int] | None = None
     goal_reward: float = 1.0
-    step_penalty: float = 0.01
+    step_penalty: float = 0.04
     move_penalty: float = 0.01
     horizon: int = 100
     clearance: float = 0.1

@@ -1,0 +1,216 @@
+"""The single-process reference runner of Algorithm 1.
+
+Small on purpose: the product is the distributed service; this runner is what its tests and benchmarks
+are measured against, and what ``arl train`` runs. Everything it does goes through the same pieces the
+services use: :func:`common.arl.episode.run_episode`, :class:`common.arl.schedule.PhaseClock`, the SAC
+agent and replay buffer of :mod:`common.sac`.
+
+Updates follow Algorithm 1: the role whose phase it is does ``updates_per_step`` gradient steps after
+each of its own env steps (once its buffer holds ``learning_starts`` transitions); the other role only
+collects. The adversary's rewards are relabelled with the protagonist's current ``V_P`` each time a
+batch is sampled.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from common.arl.config import ARLConfig
+from common.arl.episode import ADVERSARY, PROTAGONIST, EpisodeResult, random_policy, run_episode
+from common.arl.evaluate import evaluate, write_figures
+from common.arl.relabel import relabel_adversary
+from common.arl.schedule import PhaseClock
+from common.config import ConfigError, load_yaml, parse, to_dict
+from common.envs.factory import EnvConfig, make_env
+from common.envs.starts import horizon
+from common.sac.agent import SACAgent
+from common.sac.config import SACConfig
+from common.sac.replay import ReplayBuffer
+
+
+@dataclass
+class EvalConfig:
+    """Deterministic evaluation of the protagonist: one episode from each of the env's ``eval_starts()``.
+
+    every_iterations: evaluate after every this many iterations (and always at the end); 0 = only at the end.
+    """
+
+    every_iterations: int = 5
+
+    def validate(self) -> list[str]:
+        return [] if self.every_iterations >= 0 else ["every_iterations: must be 0 or more"]
+
+
+@dataclass
+class RunConfig:
+    """One training run: the task, Algorithm 1's schedule, and the two SAC agents."""
+
+    seed: int = 0
+    env: EnvConfig = field(default_factory=EnvConfig)
+    arl: ARLConfig = field(default_factory=ARLConfig)
+    protagonist: SACConfig = field(default_factory=SACConfig)
+    adversary: SACConfig = field(default_factory=SACConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+def load_run_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> RunConfig:
+    """Read a run config, apply ``KEY=VALUE`` overrides (dotted keys, YAML values), and validate it all."""
+    data = load_yaml(path)
+    errors = []
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            errors.append(f"--set {item!r}: expected KEY=VALUE")
+            continue
+        node = data
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                errors.append(f"{key}: {part} is not a mapping")
+                break
+        else:
+            node[parts[-1]] = yaml.safe_load(raw)
+    if errors:
+        raise ConfigError(errors, str(path))
+    return parse(RunConfig, data, source=str(path))
+
+
+def train_from_file(config: str | Path, out: str | Path | None = None, seed: int | None = None,
+                    overrides: list[str] | tuple[str, ...] = (), quiet: bool = False) -> dict[str, Any]:
+    """``arl train``: load the config, train, and return the summary (also in ``OUT/results.json``)."""
+    cfg = load_run_config(config, overrides)
+    if seed is not None:
+        cfg.seed = seed
+    run_dir = Path(out) if out else Path("runs") / f"{Path(config).stem}-seed{cfg.seed}"
+    return train(cfg, run_dir, quiet=quiet)
+
+
+def train(cfg: RunConfig, run_dir: Path, quiet: bool = False) -> dict[str, Any]:
+    """Run Algorithm 1 to the end; write metrics, evaluations, figures and a summary into ``run_dir``."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
+    env = make_env(cfg.env)
+    eval_env = make_env(cfg.env, render_mode="rgb_array")
+    try:
+        return _train(cfg, run_dir, env, eval_env, quiet)
+    finally:
+        env.close()
+        eval_env.close()
+
+
+def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) -> dict[str, Any]:
+    arl = cfg.arl
+    if arl.adversary_horizon > horizon(env):
+        raise ConfigError([f"arl.adversary_horizon: {arl.adversary_horizon} exceeds the env's horizon "
+                           f"{horizon(env)}"])
+    obs_dim = int(np.prod(env.observation_space.shape))
+    act_dim = int(np.prod(env.action_space.shape))
+    rng = np.random.default_rng(cfg.seed)
+    protagonist = SACAgent(obs_dim, act_dim, cfg.protagonist, seed=cfg.seed)
+    buffers = {PROTAGONIST: ReplayBuffer(obs_dim, act_dim, cfg.protagonist.buffer_size, seed=cfg.seed)}
+    agents = {PROTAGONIST: protagonist}
+    if arl.adversary == "sac":
+        agents[ADVERSARY] = SACAgent(obs_dim, act_dim, cfg.adversary, seed=cfg.seed + 1)
+        buffers[ADVERSARY] = ReplayBuffer(obs_dim, act_dim, cfg.adversary.buffer_size, seed=cfg.seed + 1)
+    sac_cfgs = {PROTAGONIST: cfg.protagonist, ADVERSARY: cfg.adversary}
+    clock = PhaseClock(arl.adversary_episodes, arl.protagonist_episodes, arl.iterations)
+    owed = {PROTAGONIST: 0.0, ADVERSARY: 0.0}
+    updates = {PROTAGONIST: 0, ADVERSARY: 0}
+    last_losses: dict[str, dict[str, float]] = {}
+
+    def sink(role: str, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray,
+             terminated: bool, truncated: bool) -> None:
+        buffer = buffers.get(role)
+        if buffer is None:  # the random adversary learns nothing and keeps no data
+            return
+        buffer.add(obs, action, reward, next_obs, terminated, truncated)
+        if role != clock.phase or len(buffer) < sac_cfgs[role].learning_starts:
+            return
+        owed[role] += sac_cfgs[role].updates_per_step
+        while owed[role] >= 1.0:
+            owed[role] -= 1.0
+            batch = buffer.sample(sac_cfgs[role].batch_size)
+            if role == ADVERSARY:
+                batch = relabel_adversary(batch, protagonist.vf)
+            last_losses[role] = agents[role].update(batch)
+            updates[role] += 1
+
+    def protagonist_act(obs: np.ndarray) -> np.ndarray:
+        return protagonist.act(obs, deterministic=False)
+
+    if arl.adversary == "sac":
+        adversary_agent = agents[ADVERSARY]
+
+        def adversary_act(obs: np.ndarray) -> np.ndarray:
+            return adversary_agent.act(obs, deterministic=False)
+        adversary = adversary_act
+    elif arl.adversary == "random":
+        adversary = random_policy(act_dim, rng)
+    else:
+        adversary = None
+
+    def value(obs: np.ndarray) -> float:
+        return float(protagonist.value(obs[None])[0])
+
+    metrics_path = run_dir / "metrics.jsonl"
+    evaluations: list[dict[str, Any]] = []
+    started = time.perf_counter()
+    episode = 0
+    env_steps = 0
+    with metrics_path.open("w") as metrics:
+        while not clock.done:
+            iteration, phase = clock.iteration, clock.phase
+            result: EpisodeResult = run_episode(
+                env, protagonist_act, adversary, arl.adversary_horizon, value, sink,
+                seed=int(rng.integers(2**31)))
+            episode += 1
+            env_steps += result.adversary_steps + result.protagonist_steps
+            record = {"kind": "episode", "episode": episode, "iteration": iteration, "phase": phase,
+                      "adversary_return": result.adversary_return,
+                      "protagonist_return": result.protagonist_return, "success": result.success,
+                      "adversary_steps": result.adversary_steps, "protagonist_steps": result.protagonist_steps,
+                      "ended_by_adversary": result.ended_by_adversary,
+                      "updates_protagonist": updates[PROTAGONIST], "updates_adversary": updates[ADVERSARY],
+                      "time_s": time.perf_counter() - started}
+            for role, losses in last_losses.items():
+                record.update({f"{role}/{k}": v for k, v in losses.items()})
+            metrics.write(json.dumps(record) + "\n")
+            iteration_ended = clock.record(iteration, phase) and (clock.done or clock.iteration != iteration)
+            if not iteration_ended:
+                continue
+            every = cfg.eval.every_iterations
+            if clock.done or (every and clock.iteration % every == 0):
+                ev = evaluate(eval_env, lambda o: protagonist.act(o, deterministic=True))
+                ev.update(iteration=clock.iteration, episode=episode, time_s=time.perf_counter() - started)
+                evaluations.append(ev)
+                metrics.write(json.dumps({"kind": "eval", **{k: v for k, v in ev.items() if k != "per_start"}})
+                              + "\n")
+                metrics.flush()
+                if not quiet:
+                    print(f"iteration {clock.iteration:4d}/{arl.iterations}  episodes {episode:6d}  "
+                          f"eval success {ev['success_rate']:.2f}  return {ev['mean_return']:+.3f}  "
+                          f"updates P {updates[PROTAGONIST]} A {updates[ADVERSARY]}  "
+                          f"{time.perf_counter() - started:7.1f} s", flush=True)
+
+    wall = time.perf_counter() - started
+    final = evaluations[-1]
+    (run_dir / "evaluations.json").write_text(json.dumps(evaluations, indent=1))
+    figures = write_figures(eval_env, final, run_dir)
+    summary = {"seed": cfg.seed, "adversary": arl.adversary, "adversary_horizon": arl.adversary_horizon,
+               "episodes": episode, "env_steps": env_steps, "updates_protagonist": updates[PROTAGONIST],
+               "updates_adversary": updates[ADVERSARY], "wall_time_s": wall,
+               "final_success_rate": final["success_rate"], "final_mean_return": final["mean_return"],
+               "figures": figures}
+    (run_dir / "results.json").write_text(json.dumps(summary, indent=1))
+    if not quiet:
+        print(f"done: {episode} episodes, {env_steps} env steps in {wall:.1f} s; final success rate from "
+              f"{len(final['per_start'])} test starts {final['success_rate']:.2f}; results in {run_dir}")
+    return summary

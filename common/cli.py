@@ -1,0 +1,61 @@
+"""The ``arl`` command: one subcommand per job; each lives in its own module and is imported lazily."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def _train(args: argparse.Namespace) -> int:
+    from common.arl.runner import train_from_file
+
+    train_from_file(args.config, out=args.out, seed=args.seed, overrides=args.set, quiet=args.quiet)
+    return 0
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from common.demo import demo
+
+    demo(out=args.out, episodes=args.episodes)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="arl", description="Adversarial Reinforcement Learning (ARL) for robot policies.")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("train", help="train one run of Algorithm 1 in a single process (the reference runner)")
+    p.add_argument("config", help="a YAML run config, e.g. configs/maze.yaml")
+    p.add_argument("--out", default=None, help="run directory (default: runs/<config name>-seed<seed>)")
+    p.add_argument("--seed", type=int, default=None, help="override the config's seed")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config value by dotted key, e.g. --set arl.iterations=5 (repeatable)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=_train)
+
+    p = sub.add_parser("demo", help="step both of the paper's environments and write pictures of them")
+    p.add_argument("--out", default="runs/demo", help="where the pictures go (default: runs/demo)")
+    p.add_argument("--episodes", type=int, default=3, help="random episodes per environment and start kind")
+    p.set_defaults(func=_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:  # a clean message for the errors users make; tracebacks for our own bugs
+        from common.config import ConfigError
+
+        if isinstance(exc, (ConfigError, FileNotFoundError)):
+            print(f"arl: {exc}", file=sys.stderr)
+            return 2
+        raise
+
+
+if __name__ == "__main__":
+    sys.exit(main())
