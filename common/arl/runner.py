@@ -23,8 +23,9 @@ import numpy as np
 import yaml
 
 from common.arl.config import ARLConfig
-from common.arl.episode import ADVERSARY, PROTAGONIST, EpisodeResult, random_policy, run_episode
+from common.arl.episode import ADVERSARY, PROTAGONIST, EpisodeResult, Policy, random_policy, run_episode
 from common.arl.evaluate import evaluate, write_figures
+from common.arl.learner import RoleLearner
 from common.arl.relabel import relabel_adversary
 from common.arl.schedule import PhaseClock
 from common.config import ConfigError, load_yaml, parse, to_dict
@@ -32,7 +33,6 @@ from common.envs.factory import EnvConfig, make_env
 from common.envs.starts import horizon
 from common.sac.agent import SACAgent
 from common.sac.config import SACConfig
-from common.sac.replay import ReplayBuffer
 
 
 @dataclass
@@ -90,10 +90,19 @@ def train_from_file(config: str | Path, out: str | Path | None = None, seed: int
     if seed is not None:
         cfg.seed = seed
     run_dir = Path(out) if out else Path("runs") / f"{Path(config).stem}-seed{cfg.seed}"
-    return train(cfg, run_dir, quiet=quiet)
+    return train(cfg, run_dir, quiet=quiet).summary
 
 
-def train(cfg: RunConfig, run_dir: Path, quiet: bool = False) -> dict[str, Any]:
+@dataclass
+class TrainResult:
+    """What :func:`train` leaves besides its files: the summary and the trained agents."""
+
+    summary: dict[str, Any]
+    protagonist: SACAgent
+    adversary: SACAgent | None
+
+
+def train(cfg: RunConfig, run_dir: Path, quiet: bool = False) -> TrainResult:
     """Run Algorithm 1 to the end; write metrics, evaluations, figures and a summary into ``run_dir``."""
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
@@ -106,7 +115,7 @@ def train(cfg: RunConfig, run_dir: Path, quiet: bool = False) -> dict[str, Any]:
         eval_env.close()
 
 
-def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) -> dict[str, Any]:
+def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) -> TrainResult:
     arl = cfg.arl
     if arl.adversary_horizon > horizon(env):
         raise ConfigError([f"arl.adversary_horizon: {arl.adversary_horizon} exceeds the env's horizon "
@@ -114,51 +123,37 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
     rng = np.random.default_rng(cfg.seed)
-    protagonist = SACAgent(obs_dim, act_dim, cfg.protagonist, seed=cfg.seed)
-    buffers = {PROTAGONIST: ReplayBuffer(obs_dim, act_dim, cfg.protagonist.buffer_size, seed=cfg.seed)}
-    agents = {PROTAGONIST: protagonist}
+    protagonist = RoleLearner(obs_dim, act_dim, cfg.protagonist, seed=cfg.seed)
+    learners = {PROTAGONIST: protagonist}
     if arl.adversary == "sac":
-        agents[ADVERSARY] = SACAgent(obs_dim, act_dim, cfg.adversary, seed=cfg.seed + 1)
-        buffers[ADVERSARY] = ReplayBuffer(obs_dim, act_dim, cfg.adversary.buffer_size, seed=cfg.seed + 1)
-    sac_cfgs = {PROTAGONIST: cfg.protagonist, ADVERSARY: cfg.adversary}
+        learners[ADVERSARY] = RoleLearner(obs_dim, act_dim, cfg.adversary, seed=cfg.seed + 1,
+                                          relabel=lambda batch: relabel_adversary(batch, protagonist.agent.vf))
     clock = PhaseClock(arl.adversary_episodes, arl.protagonist_episodes, arl.iterations)
-    owed = {PROTAGONIST: 0.0, ADVERSARY: 0.0}
-    updates = {PROTAGONIST: 0, ADVERSARY: 0}
-    last_losses: dict[str, dict[str, float]] = {}
 
     def sink(role: str, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray,
              terminated: bool, truncated: bool) -> None:
-        buffer = buffers.get(role)
-        if buffer is None:  # the random adversary learns nothing and keeps no data
-            return
-        buffer.add(obs, action, reward, next_obs, terminated, truncated)
-        if role != clock.phase or len(buffer) < sac_cfgs[role].learning_starts:
-            return
-        owed[role] += sac_cfgs[role].updates_per_step
-        while owed[role] >= 1.0:
-            owed[role] -= 1.0
-            batch = buffer.sample(sac_cfgs[role].batch_size)
-            if role == ADVERSARY:
-                batch = relabel_adversary(batch, protagonist.vf)
-            last_losses[role] = agents[role].update(batch)
-            updates[role] += 1
+        learner = learners.get(role)
+        if learner is not None:  # a random adversary learns nothing and keeps no data
+            learner.add(obs, action, reward, next_obs, terminated, truncated, learn=role == clock.phase)
 
     def protagonist_act(obs: np.ndarray) -> np.ndarray:
-        return protagonist.act(obs, deterministic=False)
+        return protagonist.agent.act(obs, deterministic=False)
 
+    adversary: Policy | None = None
     if arl.adversary == "sac":
-        adversary_agent = agents[ADVERSARY]
+        adversary_agent = learners[ADVERSARY].agent
 
         def adversary_act(obs: np.ndarray) -> np.ndarray:
             return adversary_agent.act(obs, deterministic=False)
         adversary = adversary_act
     elif arl.adversary == "random":
         adversary = random_policy(act_dim, rng)
-    else:
-        adversary = None
 
     def value(obs: np.ndarray) -> float:
-        return float(protagonist.value(obs[None])[0])
+        return float(protagonist.agent.value(obs[None])[0])
+
+    def adversary_updates() -> int:
+        return learners[ADVERSARY].updates if ADVERSARY in learners else 0
 
     metrics_path = run_dir / "metrics.jsonl"
     evaluations: list[dict[str, Any]] = []
@@ -178,17 +173,17 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
                       "protagonist_return": result.protagonist_return, "success": result.success,
                       "adversary_steps": result.adversary_steps, "protagonist_steps": result.protagonist_steps,
                       "ended_by_adversary": result.ended_by_adversary,
-                      "updates_protagonist": updates[PROTAGONIST], "updates_adversary": updates[ADVERSARY],
                       "time_s": time.perf_counter() - started}
-            for role, losses in last_losses.items():
-                record.update({f"{role}/{k}": v for k, v in losses.items()})
+            for role, learner in learners.items():
+                record[f"updates_{role}"] = learner.updates
+                record.update({f"{role}/{k}": v for k, v in learner.last_losses.items()})
             metrics.write(json.dumps(record) + "\n")
             iteration_ended = clock.record(iteration, phase) and (clock.done or clock.iteration != iteration)
             if not iteration_ended:
                 continue
             every = cfg.eval.every_iterations
             if clock.done or (every and clock.iteration % every == 0):
-                ev = evaluate(eval_env, lambda o: protagonist.act(o, deterministic=True))
+                ev = evaluate(eval_env, lambda o: protagonist.agent.act(o, deterministic=True))
                 ev.update(iteration=clock.iteration, episode=episode, time_s=time.perf_counter() - started)
                 evaluations.append(ev)
                 metrics.write(json.dumps({"kind": "eval", **{k: v for k, v in ev.items() if k != "per_start"}})
@@ -197,7 +192,7 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
                 if not quiet:
                     print(f"iteration {clock.iteration:4d}/{arl.iterations}  episodes {episode:6d}  "
                           f"eval success {ev['success_rate']:.2f}  return {ev['mean_return']:+.3f}  "
-                          f"updates P {updates[PROTAGONIST]} A {updates[ADVERSARY]}  "
+                          f"updates P {protagonist.updates} A {adversary_updates()}  "
                           f"{time.perf_counter() - started:7.1f} s", flush=True)
 
     wall = time.perf_counter() - started
@@ -205,12 +200,12 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
     (run_dir / "evaluations.json").write_text(json.dumps(evaluations, indent=1))
     figures = write_figures(eval_env, final, run_dir)
     summary = {"seed": cfg.seed, "adversary": arl.adversary, "adversary_horizon": arl.adversary_horizon,
-               "episodes": episode, "env_steps": env_steps, "updates_protagonist": updates[PROTAGONIST],
-               "updates_adversary": updates[ADVERSARY], "wall_time_s": wall,
+               "episodes": episode, "env_steps": env_steps, "updates_protagonist": protagonist.updates,
+               "updates_adversary": adversary_updates(), "wall_time_s": wall,
                "final_success_rate": final["success_rate"], "final_mean_return": final["mean_return"],
                "figures": figures}
     (run_dir / "results.json").write_text(json.dumps(summary, indent=1))
     if not quiet:
         print(f"done: {episode} episodes, {env_steps} env steps in {wall:.1f} s; final success rate from "
               f"{len(final['per_start'])} test starts {final['success_rate']:.2f}; results in {run_dir}")
-    return summary
+    return TrainResult(summary, protagonist.agent, learners[ADVERSARY].agent if ADVERSARY in learners else None)
