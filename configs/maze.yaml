@@ -10,13 +10,14 @@ arl:
   adversary_horizon: 100
   adversary_episodes: 10
   protagonist_episodes: 10
-  iterations: 40
+  iterations: 50
 protagonist:
   hidden: [64, 64]
   lr: 3.0e-4
   batch_size: 256
   gamma: 0.99
   tau: 0.005
+  init_alpha: 0.1       # the maze's rewards are ~0.05 a step: an entropy weight of 1 would drown them
   learning_starts: 1000
   updates_per_step: 1.0
 adversary:
@@ -25,6 +26,7 @@ adversary:
   batch_size: 256
   gamma: 0.99
   tau: 0.005
+  init_alpha: 0.1       # the maze's rewards are ~0.05 a step: an entropy weight of 1 would drown them
   learning_starts: 1000
   updates_per_step: 1.0
 eval:
