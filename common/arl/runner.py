@@ -15,78 +15,36 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import yaml
 
-from common.arl.config import ARLConfig
 from common.arl.episode import ADVERSARY, PROTAGONIST, EpisodeResult, Policy, random_policy, run_episode
 from common.arl.evaluate import evaluate, write_figures
 from common.arl.learner import RoleLearner
 from common.arl.relabel import relabel_adversary
+from common.arl.run_config import EvalConfig, RunConfig, load_run_config
+
+__all__ = ["EvalConfig", "RunConfig", "TrainResult", "load_run_config", "train", "train_from_file"]
 from common.arl.schedule import PhaseClock
-from common.config import ConfigError, load_yaml, parse, to_dict
-from common.envs.factory import EnvConfig, make_env
+from common.config import ConfigError, to_dict
+from common.envs.factory import make_env
 from common.envs.starts import horizon
-from common.sac.agent import SACAgent
-from common.sac.config import SACConfig
-
-
-@dataclass
-class EvalConfig:
-    """Deterministic evaluation of the protagonist: one episode from each of the env's ``eval_starts()``.
-
-    every_iterations: evaluate after every this many iterations (and always at the end); 0 = only at the end.
-    """
-
-    every_iterations: int = 5
-
-    def validate(self) -> list[str]:
-        return [] if self.every_iterations >= 0 else ["every_iterations: must be 0 or more"]
-
-
-@dataclass
-class RunConfig:
-    """One training run: the task, Algorithm 1's schedule, and the two SAC agents."""
-
-    seed: int = 0
-    env: EnvConfig = field(default_factory=EnvConfig)
-    arl: ARLConfig = field(default_factory=ARLConfig)
-    protagonist: SACConfig = field(default_factory=SACConfig)
-    adversary: SACConfig = field(default_factory=SACConfig)
-    eval: EvalConfig = field(default_factory=EvalConfig)
-
-
-def load_run_config(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> RunConfig:
-    """Read a run config, apply ``KEY=VALUE`` overrides (dotted keys, YAML values), and validate it all."""
-    data = load_yaml(path)
-    errors = []
-    for item in overrides:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            errors.append(f"--set {item!r}: expected KEY=VALUE")
-            continue
-        node = data
-        parts = key.split(".")
-        for part in parts[:-1]:
-            node = node.setdefault(part, {})
-            if not isinstance(node, dict):
-                errors.append(f"{key}: {part} is not a mapping")
-                break
-        else:
-            node[parts[-1]] = yaml.safe_load(raw)
-    if errors:
-        raise ConfigError(errors, str(path))
-    return parse(RunConfig, data, source=str(path))
+from common.sac.agent import SACAgent, set_torch_threads
 
 
 def train_from_file(config: str | Path, out: str | Path | None = None, seed: int | None = None,
                     overrides: list[str] | tuple[str, ...] = (), quiet: bool = False) -> dict[str, Any]:
-    """``arl train``: load the config, train, and return the summary (also in ``OUT/results.json``)."""
-    cfg = load_run_config(config, overrides)
+    """``arl train``: load the config, train, and return the summary (also in ``OUT/results.json``).
+
+    A ``service`` section (``arl run``'s deployment settings) is checked and otherwise ignored, so the
+    same file runs in one process and as the distributed service."""
+    from common.service_config import ServiceRunConfig
+
+    cfg: RunConfig = load_run_config(config, overrides, cls=ServiceRunConfig)
     if seed is not None:
         cfg.seed = seed
     run_dir = Path(out) if out else Path("runs") / f"{Path(config).stem}-seed{cfg.seed}"
@@ -104,6 +62,7 @@ class TrainResult:
 
 def train(cfg: RunConfig, run_dir: Path, quiet: bool = False) -> TrainResult:
     """Run Algorithm 1 to the end; write metrics, evaluations, figures and a summary into ``run_dir``."""
+    set_torch_threads(1)  # at these sizes a second thread only adds synchronisation (docs/benchmarks.md)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
     env = make_env(cfg.env)

@@ -1,0 +1,104 @@
+"""SAC hyperparameters: one documented dataclass, parsed with :func:`common.config.parse`.
+
+No torch here: actors and the coordinator read this config too.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+def derive_seed(seed: int, stream: str) -> int:
+    """An independent seed for one random stream of ``seed`` (``"init"``, ``"noise"``, ``"replay"``, ...).
+
+    The agent and the replay buffer of a role are usually given the same seed; deriving one seed per
+    stream keeps their generators from replaying the same raw sequence.
+    """
+    state = np.random.SeedSequence([seed & 0xFFFFFFFF, seed >> 32 & 0xFFFFFFFF, zlib.crc32(stream.encode())])
+    return int(state.generate_state(1, np.uint64)[0] >> 1)
+
+
+@dataclass
+class SACConfig:
+    """Hyperparameters of one SAC agent (protagonist or adversary).
+
+    Seeds are not part of this config: :class:`~common.sac.agent.SACAgent` and
+    :class:`~common.sac.replay.ReplayBuffer` take an explicit ``seed`` so the runner can derive one
+    per role (and per process) from the run's seed; each derives its streams with :func:`derive_seed`.
+    """
+
+    hidden: list[int] = field(default_factory=lambda: [64, 64])
+    """Hidden layer widths, shared by the actor, both Q critics and the value net ``V_P`` (ReLU)."""
+
+    lr: float = 3e-4
+    """Adam learning rate for actor, critics, value net and temperature (as in SB3 and CleanRL)."""
+
+    batch_size: int = 256
+    """Transitions per gradient step (minibatch sampled uniformly with replacement)."""
+
+    gamma: float = 0.99
+    """Discount factor of the soft Bellman target."""
+
+    tau: float = 0.005
+    """Polyak coefficient: ``target <- (1 - tau) * target + tau * online`` after every update."""
+
+    init_alpha: float = 1.0
+    """Initial entropy temperature alpha. 1.0 is the default of stable-baselines (the paper's
+    implementation), SB3 and CleanRL; with ``autotune_alpha`` it is only a starting point."""
+
+    autotune_alpha: bool = True
+    """Learn alpha towards ``target_entropy`` (SAC-v2). False keeps alpha fixed at ``init_alpha``."""
+
+    target_entropy: float | None = None
+    """Entropy target of the temperature loss; None means ``-act_dim`` (the SAC paper's heuristic)."""
+
+    buffer_size: int = 1_000_000
+    """Replay capacity in transitions; the oldest are overwritten once it is full."""
+
+    learning_starts: int = 1000
+    """Transitions in the replay buffer before the first update (the runner checks this)."""
+
+    updates_per_step: float = 1.0
+    """Gradient steps per collected transition (update-to-data ratio). The paper used 5 for
+    disentangling and 1 for the maze. Fractions are allowed (0.25 = one update per 4 transitions)."""
+
+    device: str = "cpu"
+    """Torch device of the learner ("cpu", "cuda", "cuda:1"). Replay storage stays in host memory."""
+
+    def resolved_target_entropy(self, act_dim: int) -> float:
+        """``target_entropy`` with None replaced by ``-act_dim``."""
+        return -float(act_dim) if self.target_entropy is None else float(self.target_entropy)
+
+    def validate(self) -> list[str]:
+        """Every out-of-range value, one line per problem (called by :func:`common.config.parse`)."""
+        errors: list[str] = []
+        if not self.hidden:
+            errors.append("hidden: needs at least one layer")
+        for i, width in enumerate(self.hidden):
+            if width < 1:
+                errors.append(f"hidden[{i}]: must be >= 1, got {width}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            errors.append(f"lr: must be a positive finite number, got {self.lr}")
+        if self.batch_size < 1:
+            errors.append(f"batch_size: must be >= 1, got {self.batch_size}")
+        if not 0.0 <= self.gamma <= 1.0:
+            errors.append(f"gamma: must be in [0, 1], got {self.gamma}")
+        if not 0.0 < self.tau <= 1.0:
+            errors.append(f"tau: must be in (0, 1], got {self.tau}")
+        if not (self.init_alpha > 0 and math.isfinite(self.init_alpha)):
+            errors.append(f"init_alpha: must be a positive finite number, got {self.init_alpha}")
+        if self.target_entropy is not None and not math.isfinite(self.target_entropy):
+            errors.append(f"target_entropy: must be finite or null, got {self.target_entropy}")
+        if self.buffer_size < 1:
+            errors.append(f"buffer_size: must be >= 1, got {self.buffer_size}")
+        if self.learning_starts < 0:
+            errors.append(f"learning_starts: must be >= 0, got {self.learning_starts}")
+        if not (self.updates_per_step > 0 and math.isfinite(self.updates_per_step)):
+            errors.append(f"updates_per_step: must be a positive finite number, got {self.updates_per_step}")
+        if not (self.device == "cpu" or self.device == "cuda" or self.device.startswith("cuda:")):
+            errors.append(f"device: must be 'cpu', 'cuda' or 'cuda:N', got {self.device!r}")
+        return errors
