@@ -20,6 +20,18 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _run(args: argparse.Namespace) -> int:
+    from services.launch import run
+
+    return run(args.config, overrides=args.set, out=args.out, quiet=args.quiet)
+
+
+def _status(args: argparse.Namespace) -> int:
+    from services.launch import status
+
+    return status(args.run, connect=args.connect, as_json=args.json)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="arl", description="Adversarial Reinforcement Learning (ARL) for robot policies.")
@@ -33,6 +45,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override one config value by dotted key, e.g. --set arl.iterations=5 (repeatable)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.set_defaults(func=_train)
+
+    p = sub.add_parser("run", help="run the distributed service on this machine: router, learners, coordinator, actors")
+    p.add_argument("config", help="a YAML run config with a service section, e.g. configs/smoke.yaml")
+    p.add_argument("--out", default=None, help="run directory (default: runs/<service.run_id>)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override one config value by dotted key, e.g. --set service.actors=3 (repeatable)")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.set_defaults(func=_run)
+
+    p = sub.add_parser("status", help="print the status of every process of a running run")
+    p.add_argument("run", help="the run directory (holding its resolved config.yaml) or its config file")
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint of the run's router (default: the one in the config)")
+    p.add_argument("--json", action="store_true", help="one JSON object per process")
+    p.set_defaults(func=_status)
 
     p = sub.add_parser("demo", help="step both of the paper's environments and write pictures of them")
     p.add_argument("--out", default="runs/demo", help="where the pictures go (default: runs/demo)")

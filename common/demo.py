@@ -21,7 +21,7 @@ def demo(out: str | Path = "runs/demo", episodes: int = 3, seed: int = 0) -> Non
     for env_id in (MAZE_ID, DISENTANGLE_ID):
         env = make_env(EnvConfig(id=env_id), render_mode="rgb_array")
         try:
-            act_dim = int(np.prod(env.action_space.shape))
+            act_dim = int(np.prod(env.action_space.shape or ()))
             policy = random_policy(act_dim, rng)
             name = env_id.split("/")[1].split("-")[0].lower()
             for start in (TRAIN, EVAL):
@@ -34,7 +34,7 @@ def demo(out: str | Path = "runs/demo", episodes: int = 3, seed: int = 0) -> Non
                     if i == 0:
                         env.reset(seed=seed, options={"start": start})
                         path = out / f"{name}-{start}.png"
-                        write_png(path, env.render())
+                        write_png(path, np.asarray(env.render()))
                 print(f"{env_id:24s} start={start:5s}  {episodes} random episodes, {steps:4d} steps, "
                       f"{successes} solved; picture: {out / f'{name}-{start}.png'}")
         finally:

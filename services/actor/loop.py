@@ -1,0 +1,377 @@
+"""The actor: runs ARL episodes with the latest policies and sends what it saw. Torch-free on purpose.
+
+One process, one Zenoh session, ``envs_per_actor`` env threads. Per episode (``common.arl.episode``):
+the adversary for ``H_A`` steps from ``mu_R``, then the protagonist for ``H_P`` steps. Before every step
+the acting thread (in :meth:`Gate.before_step`):
+
+1. waits while the coordinator's credit does not allow another training step (flow control; it sends
+   its unsent transitions first, so the learners can catch up on them);
+2. swaps in the newest weights that arrived (never waiting for any);
+3. notes the (iteration, phase) announced now: each transition carries it, with the acting version.
+
+Transitions are sent per role in batches (full, at every episode end, when the announced phase changes,
+and before waiting). After each finished episode one :class:`EpisodeReport`. When the phase is
+``done`` or the process is asked to stop, the episode in progress is abandoned (never reported, so
+never counted), everything produced is sent, and the session stays open ``linger_s`` before closing.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import zenoh
+
+from common.arl.episode import ADVERSARY, PROTAGONIST, random_policy, run_episode
+from common.envs.factory import make_env
+from common.keys import RunKeys
+from common.messages import (
+    DropCounter,
+    EpisodeReport,
+    PhaseAnnouncement,
+    Status,
+    TransitionBatch,
+    Weights,
+    decode_or_drop,
+    encode,
+)
+from common.sac.numpy_policy import NumpyPolicy
+from common.service_config import run_shape
+from common.zenoh_session import open_session
+from services.runtime import ServiceArgs, env_dims, log, stop_event
+
+SERVICE = "actor"
+
+
+class StopEpisodeError(Exception):
+    """Raised inside a step when the run is over or the process stops: the episode is abandoned."""
+
+
+@dataclass
+class PolicySlot:
+    """The newest weights received for one role (set by the subscriber) and the one in use."""
+
+    pending: Weights | None = None
+    version: int = -1
+    policy: NumpyPolicy | None = None
+    swaps: int = 0
+
+    def offer(self, w: Weights) -> None:
+        if self.pending is None or w.version > self.pending.version:
+            self.pending = w  # a reference swap: atomic under the GIL; the acting thread picks it up
+
+    def refresh(self, seed: int) -> None:
+        """Swap in the pending weights if newer (between steps only)."""
+        w = self.pending
+        if w is not None and w.version > self.version:
+            try:
+                policy = NumpyPolicy(w.tensors, seed=seed + w.version)
+            except ValueError:
+                self.version = w.version  # malformed arrays: keep the old policy, do not retry
+                return
+            self.policy, self.version = policy, w.version
+            self.swaps += 1
+
+
+@dataclass
+class Shared:
+    """State shared by the env threads and the subscribers of one actor process."""
+
+    actor_id: str
+    lock: threading.Condition = field(default_factory=threading.Condition)
+    phase: PhaseAnnouncement | None = None
+    steps: int = 0
+    """Training steps taken (both roles), what credits are compared with."""
+    episodes_reported: int = 0
+    episodes_abandoned: int = 0
+    next_episode: int = 0
+    waits: int = 0
+    wait_s: float = 0.0
+    transitions_sent: int = 0
+    batches_sent: int = 0
+    slots: dict[str, PolicySlot] = field(default_factory=lambda: {PROTAGONIST: PolicySlot(), ADVERSARY: PolicySlot()})
+    drops: DropCounter = field(default_factory=DropCounter)
+
+    def on_phase(self, msg: PhaseAnnouncement) -> None:
+        with self.lock:
+            if self.phase is None or msg.seq > self.phase.seq:
+                self.phase = msg
+                self.lock.notify_all()
+
+    def allowed(self) -> bool:
+        """Whether one more training step is within the credit (call with the lock held)."""
+        p = self.phase
+        if p is None or p.phase == "done":
+            return False
+        if p.credits is None:
+            return True
+        return self.steps < p.credits.get(self.actor_id, 0)
+
+
+class Batcher:
+    """The unsent transitions of one role of one env thread."""
+
+    def __init__(self, role: str, obs_dim: int, act_dim: int) -> None:
+        self.role = role
+        self.rows: list[tuple[Any, ...]] = []
+        self.tag: tuple[int, str] | None = None
+        self.obs_dim, self.act_dim = obs_dim, act_dim
+
+    def batch(self, run_id: str, actor_id: str, seq: int) -> TransitionBatch:
+        cols = list(zip(*self.rows, strict=True))
+        assert self.tag is not None
+        return TransitionBatch(
+            run_id=run_id, role=self.role, actor_id=actor_id, seq=seq,  # type: ignore[arg-type]
+            iteration=self.tag[0], phase=self.tag[1],  # type: ignore[arg-type]
+            episode_ids=np.array(cols[0], dtype=np.int64), policy_versions=np.array(cols[1], dtype=np.int64),
+            obs=np.array(cols[2], dtype=np.float32).reshape(-1, self.obs_dim),
+            actions=np.array(cols[3], dtype=np.float32).reshape(-1, self.act_dim),
+            rewards=np.array(cols[4], dtype=np.float32),
+            next_obs=np.array(cols[5], dtype=np.float32).reshape(-1, self.obs_dim),
+            terminated=np.array(cols[6], dtype=bool), truncated=np.array(cols[7], dtype=bool))
+
+
+def run(args: ServiceArgs) -> int:
+    """The actor process: connect, then run episodes in ``envs_per_actor`` threads until the run is done."""
+    cfg, svc = args.config, args.config.service
+    actor_id = args.process_id
+    say = log(SERVICE, actor_id)
+    stop = stop_event()
+    keys = RunKeys(svc.run_id)
+    obs_dim, act_dim, env_horizon = env_dims(cfg)
+    shape = run_shape(cfg, obs_dim, act_dim)
+    shared = Shared(actor_id)
+    learning_adversary = cfg.arl.adversary == "sac"
+    roles_needed = [PROTAGONIST] + ([ADVERSARY] if learning_adversary else [])
+    started = time.time()
+
+    with open_session(svc.zenoh_client(args.connect)) as session:
+        def on_phase(sample: zenoh.Sample) -> None:
+            msg = decode_or_drop(sample.payload.to_bytes(), shape, PhaseAnnouncement, shared.drops)
+            if msg is not None:
+                shared.on_phase(msg)
+
+        def on_weights(sample: zenoh.Sample) -> None:
+            msg = decode_or_drop(sample.payload.to_bytes(), shape, Weights, shared.drops)
+            if msg is not None and msg.net == "policy" and str(sample.key_expr) == keys.weights(msg.role):
+                shared.slots[msg.role].offer(msg)
+            elif msg is not None:
+                shared.drops.add("wrong_key")
+
+        def status() -> Status:
+            p = shared.phase
+            return Status(
+                run_id=svc.run_id, service=SERVICE, process_id=actor_id, time=time.time(),
+                counters={"steps": shared.steps, "episodes": shared.episodes_reported,
+                          "episodes_abandoned": shared.episodes_abandoned, "credit_waits": shared.waits,
+                          "credit_wait_s": shared.wait_s, "transitions_sent": shared.transitions_sent,
+                          "batches_sent": shared.batches_sent,
+                          "weight_swaps": sum(s.swaps for s in shared.slots.values()),
+                          "protagonist_version": shared.slots[PROTAGONIST].version,
+                          "adversary_version": shared.slots[ADVERSARY].version,
+                          "uptime_s": time.time() - started},
+                dropped=shared.drops.snapshot(),
+                info={"pid": os.getpid(), "phase": p.phase if p else None,
+                      "credit": (p.credits or {}).get(actor_id) if p else None})
+
+        def on_status_query(query: zenoh.Query) -> None:
+            query.reply(keys.status(SERVICE, actor_id), encode(status(), shape.limits))
+
+        session.declare_subscriber(keys.phase, on_phase)
+        session.declare_subscriber(keys.weights_sub(), on_weights)
+        session.declare_queryable(keys.status(SERVICE, actor_id), on_status_query)
+        publishers = {role: session.declare_publisher(keys.transitions(role, actor_id),
+                                                      congestion_control=zenoh.CongestionControl.BLOCK)
+                      for role in roles_needed}
+        episodes_pub = session.declare_publisher(keys.episodes(actor_id),
+                                                 congestion_control=zenoh.CongestionControl.BLOCK)
+        token = session.liveliness().declare_token(keys.alive(SERVICE, actor_id))  # keep the reference
+
+        # Late join: ask for what is current (the coordinator answers), until there is something to act with.
+        while not stop.is_set() and not _ready(shared, roles_needed):
+            for key in [keys.phase] + [keys.weights(r) for r in roles_needed]:
+                for reply in session.get(key, timeout=1.0):
+                    if reply.ok is not None:
+                        (on_phase if key == keys.phase else on_weights)(reply.ok)
+            if not _ready(shared, roles_needed):
+                stop.wait(0.2)
+        say(f"ready: phase {shared.phase.phase if shared.phase else None}, versions "
+            f"{ {r: shared.slots[r].version for r in roles_needed} }")
+
+        seq = {role: 0 for role in roles_needed}
+        send_lock = threading.Lock()
+
+        def send(batcher: Batcher) -> None:
+            if not batcher.rows or batcher.role not in publishers:
+                batcher.rows.clear()
+                return
+            with send_lock:
+                for i in range(0, len(batcher.rows), svc.batch_transitions):
+                    part = Batcher(batcher.role, obs_dim, act_dim)
+                    part.rows, part.tag = batcher.rows[i:i + svc.batch_transitions], batcher.tag
+                    publishers[batcher.role].put(encode(part.batch(svc.run_id, actor_id, seq[batcher.role]),
+                                                        shape.limits))
+                    seq[batcher.role] += 1
+                    shared.batches_sent += 1
+                    shared.transitions_sent += len(part.rows)
+            batcher.rows.clear()
+
+        def worker(index: int) -> None:
+            env = RewardTap(make_env(cfg.env))
+            rng = np.random.default_rng([cfg.seed, _actor_seed(actor_id), index])
+            random_adversary = random_policy(act_dim, rng) if cfg.arl.adversary == "random" else None
+            batchers = {role: Batcher(role, obs_dim, act_dim) for role in (PROTAGONIST, ADVERSARY)}
+            current: dict[str, Any] = {}
+
+            def flush_all() -> None:
+                for b in batchers.values():
+                    send(b)
+
+            def before_step(role: str) -> tuple[int, str]:
+                """Flow control, weight swap and the phase tag of the step about to be taken."""
+                with shared.lock:
+                    if not shared.allowed() and not stop.is_set():
+                        shared.waits += 1
+                        t0 = time.monotonic()
+                        shared.lock.release()
+                        try:
+                            flush_all()  # what the credit paid for goes out before waiting for more
+                        finally:
+                            shared.lock.acquire()
+                        while not shared.allowed() and not stop.is_set() and not _done(shared):
+                            shared.lock.wait(0.1)
+                        shared.wait_s += time.monotonic() - t0
+                    p = shared.phase
+                    if stop.is_set() or p is None or p.phase == "done":
+                        raise StopEpisodeError
+                    shared.steps += 1
+                    tag = (p.iteration, p.phase)
+                shared.slots[role].refresh(cfg.seed)
+                env.role = role
+                current.setdefault("episode_tag", tag)  # an episode belongs to the phase of its first step
+                current["tag"] = tag
+                return tag
+
+            def acting(role: str) -> Any:
+                def act(obs: np.ndarray) -> np.ndarray:
+                    before_step(role)
+                    if role == ADVERSARY and random_adversary is not None:
+                        current["version"] = 0
+                        return random_adversary(obs)
+                    slot = shared.slots[role]
+                    current["version"] = slot.version
+                    assert slot.policy is not None
+                    return slot.policy.act(obs, rng=rng)
+                return act
+
+            def sink(role: str, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray,
+                     terminated: bool, truncated: bool) -> None:
+                b = batchers[role]
+                tag = current["tag"]
+                if b.tag != tag:
+                    send(b)  # a batch holds one (iteration, phase)
+                    b.tag = tag
+                b.rows.append((current["episode"], current["version"], obs, action, reward, next_obs,
+                               terminated, truncated))
+                if len(b.rows) >= svc.batch_transitions:
+                    send(b)
+                current["last_version"][role] = current["version"]
+
+            protagonist = acting(PROTAGONIST)
+            adversary = acting(ADVERSARY) if cfg.arl.adversary != "none" else None
+            try:
+                while not stop.is_set():
+                    with shared.lock:
+                        if _done(shared):
+                            break
+                        episode_id = shared.next_episode
+                        shared.next_episode += 1
+                    current.clear()
+                    current.update(episode=episode_id, last_version={PROTAGONIST: 0, ADVERSARY: 0})
+                    env.returns = {PROTAGONIST: 0.0, ADVERSARY: 0.0}
+                    try:
+                        result = run_episode(env, protagonist, adversary, cfg.arl.adversary_horizon, None, sink,
+                                             seed=int(rng.integers(2**31)))
+                    except StopEpisodeError:
+                        with shared.lock:
+                            shared.episodes_abandoned += 1
+                        break
+                    flush_all()  # transitions go no later than the end of their episode
+                    iteration, phase = current["episode_tag"]
+                    with shared.lock:
+                        total_steps = shared.steps
+                    terminated = result.ended_by_adversary or 0 < result.protagonist_steps < env_horizon
+                    report = EpisodeReport(
+                        run_id=svc.run_id, actor_id=actor_id, episode_id=episode_id, iteration=iteration,
+                        phase=phase, is_eval=False, start="train", start_index=-1,
+                        protagonist_return=result.protagonist_return, adversary_return=env.returns[ADVERSARY],
+                        success=result.success, terminated=terminated,
+                        adversary_steps=result.adversary_steps, protagonist_steps=result.protagonist_steps,
+                        adversary_version=current["last_version"][ADVERSARY],
+                        protagonist_version=current["last_version"][PROTAGONIST],
+                        actor_steps=total_steps)
+                    with send_lock:
+                        episodes_pub.put(encode(report, shape.limits))
+                    with shared.lock:
+                        shared.episodes_reported += 1
+            finally:
+                flush_all()  # whatever was produced goes out, even from an abandoned episode
+                env.close()
+
+        threads = [threading.Thread(target=worker, args=(i,), name=f"env-{i}", daemon=True)
+                   for i in range(svc.envs_per_actor)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            while t.is_alive():
+                t.join(0.2)
+                if stop.is_set():
+                    with shared.lock:
+                        shared.lock.notify_all()
+        say(f"stopping: {shared.episodes_reported} episodes, {shared.steps} steps, "
+            f"{shared.transitions_sent} transitions sent, {shared.waits} waits for credit ({shared.wait_s:.1f} s), "
+            f"{sum(s.swaps for s in shared.slots.values())} weight swaps, dropped {shared.drops.snapshot()}")
+        time.sleep(svc.linger_s)  # a closing session drops what is still queued (FACTS.md)
+        token.undeclare()
+    return 0
+
+
+class RewardTap(gym.Wrapper):
+    """Sums the env's own reward per role: the report's ``adversary_return`` is the task reward over the
+    adversary's steps (its training reward ``-V_P`` is its learner's to compute)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.role = PROTAGONIST
+        self.returns = {PROTAGONIST: 0.0, ADVERSARY: 0.0}
+
+    def step(self, action: Any) -> Any:
+        out = self.env.step(action)
+        self.returns[self.role] += float(out[1])
+        return out
+
+
+def _done(shared: Shared) -> bool:
+    return shared.phase is not None and shared.phase.phase == "done"
+
+
+def _ready(shared: Shared, roles: list[str]) -> bool:
+    for role in roles:
+        slot = shared.slots[role]
+        slot.refresh(0)
+        if slot.policy is None:
+            return False
+    return shared.phase is not None
+
+
+def _actor_seed(actor_id: str) -> int:
+    """A stable number from the actor id (Python's ``hash`` of a str changes between processes)."""
+    h = 0
+    for ch in actor_id.encode():
+        h = (h * 131 + ch) % (2**31)
+    return h

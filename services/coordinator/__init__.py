@@ -1,0 +1,1 @@
+"""The coordinator service: phase clock, flow control, membership, evaluation, metrics."""

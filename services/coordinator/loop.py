@@ -1,0 +1,432 @@
+"""The coordinator: the phase clock, flow control, membership, weights for late joiners, evaluation, metrics.
+
+One loop (:func:`run`), ticking every ~20 ms; the Zenoh callbacks only decode-or-drop and hand off.
+
+- **Phase clock** (:class:`common.arl.schedule.PhaseClock`): each episode report counts once, in the
+  (iteration, phase) its first step was taken in; episodes of a phase that is already over are received
+  but not counted. A report is sent only after its episode is over, so an actor that dies mid-episode
+  loses exactly that episode and nothing is counted twice (reports are also de-duplicated by
+  ``(actor_id, episode_id)``).
+- **Announcements**: at every phase change and every ``status_every_s``: iteration, phase, quota,
+  counted, the current versions (of the weights the coordinator holds), and the credits.
+- **Flow control** (credits, see docs/protocol.md section 8): the actors together may be at most
+  ``max_lag_steps`` training steps ahead of what the learners have ingested and paid the updates for
+  (``ingested - backlog`` in their status). New allowance is shared evenly among the live actors;
+  credits of actors that died are written off, so the pool never leaks.
+- **Weights for everyone**: it keeps the newest policy of each role and ``V_P`` (raw bytes, as
+  published) and answers ``get`` on their keys, and on the phase key, for processes that join late.
+- **Membership** by liveliness tokens (a subscriber with history): joins and departures are logged and
+  an actor that goes is removed from the credits.
+- **Evaluation** of the protagonist (deterministic, numpy, ``eval_starts()``) every
+  ``eval.every_iterations`` and at the end, once the protagonist learner has handed over its final
+  version of the phase; never training data.
+- **Files**: ``metrics.jsonl``, ``coordinator_state.json`` (the clock, counts and seq, written
+  atomically at every count so a restart resumes), ``evaluations.json``, figures, ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import queue
+import time
+from collections import Counter
+from typing import Any
+
+import zenoh
+
+from common.arl.evaluate import evaluate, write_figures
+from common.arl.schedule import ADVERSARY, DONE, PROTAGONIST, PhaseClock
+from common.envs.factory import make_env
+from common.keys import RunKeys
+from common.messages import (
+    DropCounter,
+    EpisodeReport,
+    PhaseAnnouncement,
+    Status,
+    Weights,
+    decode_or_drop,
+    encode,
+)
+from common.sac.numpy_policy import NumpyPolicy
+from common.service_config import run_shape
+from common.zenoh_session import open_session
+from services.runtime import Every, ServiceArgs, env_dims, log, stop_event, write_json_atomic
+
+SERVICE = "coordinator"
+TICK_S = 0.02
+HANDOVER_TIMEOUT_S = 15.0
+"""Longest wait for a learner's final version before evaluating with what is there."""
+EXIT_TIMEOUT_S = 60.0
+"""Longest wait, once done, for learners and actors to leave."""
+
+
+def run(args: ServiceArgs) -> int:
+    cfg, svc = args.config, args.config.service
+    pid = args.process_id
+    say = log(SERVICE, pid)
+    stop = stop_event()
+    keys = RunKeys(svc.run_id)
+    obs_dim, act_dim, _ = env_dims(cfg)
+    shape = run_shape(cfg, obs_dim, act_dim)
+    run_dir = args.run_dir
+    run_dir.mkdir(parents=True, exist_ok=True)
+    state_path = run_dir / "coordinator_state.json"
+    learners = ["learner_protagonist"] + (["learner_adversary"] if cfg.arl.adversary == "sac" else [])
+
+    # --- the clock and counts, resumed if this run was started before ---------------------------------
+    arl = cfg.arl
+    clock = PhaseClock(arl.adversary_episodes, arl.protagonist_episodes, arl.iterations)
+    counts: Counter[str] = Counter()  # "iteration/phase" -> episodes counted
+    totals = {"received": 0, "counted": 0, "uncounted": 0, "duplicates": 0, "steps": 0,
+              "adversary_steps": 0}
+    seq = 0
+    evaluations: list[dict[str, Any]] = []
+    if state_path.is_file():
+        saved = json.loads(state_path.read_text())
+        for name in ("iteration", "phase", "episodes_in_phase"):
+            setattr(clock, name, saved["clock"][name])
+        counts.update(saved["counts"])
+        totals.update(saved["totals"])
+        seq = int(saved["seq"]) + 1
+        evaluations = list(saved.get("evaluations", []))
+        say(f"resumed: iteration {clock.iteration}, phase {clock.phase}, {totals['counted']} episodes counted")
+
+    def persist() -> None:
+        write_json_atomic(state_path, {
+            "clock": {"iteration": clock.iteration, "phase": clock.phase,
+                      "episodes_in_phase": clock.episodes_in_phase},
+            "counts": dict(counts), "totals": totals, "seq": seq, "evaluations": evaluations})
+
+    drops = DropCounter()
+    reports: queue.Queue[EpisodeReport] = queue.Queue()
+    membership: queue.Queue[tuple[zenoh.SampleKind, str]] = queue.Queue()
+    learner_status: dict[str, Status] = {}  # written by a subscriber thread: iterate over list() copies
+    weights: dict[str, tuple[int, bytes, Weights]] = {}  # key -> (version, raw bytes, decoded)
+    announcement: dict[str, bytes] = {}
+    live: dict[str, set[str]] = {}  # service -> process ids
+    credits: dict[str, int] = {}  # live, admitted actors
+    credits_dead = 0  # credit granted to actors that are gone
+    written_off = 0  # credit of gone actors that they never used
+    last_report_steps: dict[str, int] = {}
+    seen: set[tuple[str, int]] = set()
+    last_eval: dict[str, Any] = evaluations[-1] if evaluations else {}
+    metrics = (run_dir / "metrics.jsonl").open("a")
+    board = _tensorboard(run_dir / "tensorboard")
+
+    def metric(kind: str, **fields: Any) -> None:
+        metrics.write(json.dumps({"kind": kind, "time": time.time(), **fields}) + "\n")
+        if board is not None and kind in ("eval", "progress"):
+            step = totals["counted"]
+            for name, value in fields.items():
+                if isinstance(value, (int, float)) and not isinstance(value, bool):
+                    board.add_scalar(f"{kind}/{name}", value, step)
+
+    with open_session(svc.zenoh_client(args.connect)) as session:
+        def on_report(sample: zenoh.Sample) -> None:
+            msg = decode_or_drop(sample.payload.to_bytes(), shape, EpisodeReport, drops)
+            if msg is None:
+                return
+            if keys.actor_of(sample.key_expr) != msg.actor_id:
+                drops.add("wrong_sender")
+                return
+            reports.put(msg)
+
+        def on_learner_status(sample: zenoh.Sample) -> None:
+            msg = decode_or_drop(sample.payload.to_bytes(), shape, Status, drops)
+            if msg is not None:
+                learner_status[msg.service] = msg
+
+        def on_weights(sample: zenoh.Sample) -> None:
+            data = sample.payload.to_bytes()
+            msg = decode_or_drop(data, shape, Weights, drops)
+            if msg is None:
+                return
+            key = keys.weights(msg.role) if msg.net == "policy" else keys.value(msg.role)
+            if key != str(sample.key_expr):
+                drops.add("wrong_key")
+                return
+            held = weights.get(key)
+            if held is None or msg.version > held[0]:
+                weights[key] = (msg.version, data, msg)
+
+        def on_alive(sample: zenoh.Sample) -> None:
+            membership.put((sample.kind, str(sample.key_expr)))
+
+        def reply_with(key: str, source: dict[str, Any], pick: Any) -> Any:
+            def answer(query: zenoh.Query) -> None:
+                held = source.get(key)
+                if held is not None:
+                    query.reply(key, pick(held))
+            return answer
+
+        def status() -> Status:
+            p = learner_status.get("learner_protagonist")
+            a = learner_status.get("learner_adversary")
+            return Status(
+                run_id=svc.run_id, service=SERVICE, process_id=pid, time=time.time(),
+                counters={"iteration": clock.iteration, "episodes_in_phase": clock.episodes_in_phase,
+                          "quota": clock.quota, "seq": seq, **{f"episodes_{k}": v for k, v in totals.items()},
+                          "actors": len(live.get("actor", ())), "transitions_per_s": transitions_per_s(),
+                          "updates_per_s": updates_per_s(), "credit_pool": sum(credits.values()),
+                          "staleness_mean": _counter(p, "staleness_mean") if clock.phase != ADVERSARY
+                          else _counter(a, "staleness_mean")},
+                dropped=drops.snapshot(),
+                info={"pid": os.getpid(), "phase": clock.phase, "iterations": arl.iterations,
+                      "counts": dict(counts), "versions": versions(),
+                      "members": {s: sorted(ids) for s, ids in list(live.items())},
+                      "learners": {name: {"updates": _counter(st, "updates"), "ingested": _counter(st, "ingested"),
+                                          "backlog": _counter(st, "backlog"), "dropped": dict(st.dropped)}
+                                   for name, st in list(learner_status.items())},
+                      "last_eval": {k: v for k, v in last_eval.items() if k != "per_start"} or None,
+                      "run_dir": str(run_dir)})
+
+        def on_status_query(query: zenoh.Query) -> None:
+            query.reply(keys.status(SERVICE, pid), encode(status(), shape.limits))
+
+        session.declare_subscriber(keys.episodes_sub(), on_report)
+        for name in learners:
+            session.declare_subscriber(keys.status_sub(name), on_learner_status)
+        session.declare_subscriber(keys.weights_sub(), on_weights)
+        session.declare_subscriber(keys.value("protagonist"), on_weights)
+        session.liveliness().declare_subscriber(keys.alive_sub(), on_alive, history=True)
+        session.declare_queryable(keys.phase, reply_with(keys.phase, announcement, lambda b: b))
+        for key in (keys.weights(PROTAGONIST), keys.weights(ADVERSARY), keys.value(PROTAGONIST)):
+            session.declare_queryable(key, reply_with(key, weights, lambda held: held[1]))
+        session.declare_queryable(keys.status(SERVICE, pid), on_status_query)
+        phase_pub = session.declare_publisher(keys.phase, congestion_control=zenoh.CongestionControl.BLOCK)
+        token = session.liveliness().declare_token(keys.alive(SERVICE, pid))
+
+        def versions() -> dict[str, int]:
+            def v(key: str) -> int:
+                return weights[key][0] if key in weights else 0
+            return {"adversary": v(keys.weights(ADVERSARY)), "protagonist": v(keys.weights(PROTAGONIST)),
+                    "value": v(keys.value(PROTAGONIST))}
+
+        def transitions_per_s() -> float:
+            return sum(_counter(st, "ingest_per_s") for st in list(learner_status.values()))
+
+        def updates_per_s() -> float:
+            return sum(_counter(st, "updates_per_s") for st in list(learner_status.values()))
+
+        def announce() -> None:
+            nonlocal seq
+            v = versions()
+            msg = PhaseAnnouncement(
+                run_id=svc.run_id, seq=seq, iteration=min(clock.iteration, arl.iterations - 1) if clock.done
+                else clock.iteration, iterations=arl.iterations, phase=clock.phase, quota=clock.quota,
+                counted=clock.episodes_in_phase, adversary_version=v["adversary"],
+                protagonist_version=v["protagonist"], value_version=v["value"],
+                credits=None if svc.free_running else dict(credits))
+            data = encode(msg, shape.limits)
+            announcement[keys.phase] = data
+            phase_pub.put(data)
+            seq += 1
+
+        def learners_ready() -> bool:
+            return all(live.get(name) for name in learners) and all(name in learner_status for name in learners)
+
+        def grant() -> bool:
+            """Share new allowance among the live actors: total credit <= what the learners finished + lag."""
+            if svc.free_running or not credits or not learners_ready():
+                return False
+            done_steps = 0.0
+            for name in learners:
+                st = learner_status[name]
+                done_steps += _counter(st, "ingested") - _counter(st, "backlog")
+            if "learner_adversary" not in learners:  # a random adversary's steps are not sent anywhere
+                done_steps += totals["adversary_steps"]
+            pool = int(done_steps) + svc.max_lag_steps + written_off - credits_dead - sum(credits.values())
+            share = pool // len(credits)
+            if share < max(1, svc.max_lag_steps // (8 * len(credits))):
+                return False
+            for actor in credits:
+                credits[actor] += share
+            return True
+
+        def handle_membership() -> None:
+            nonlocal credits_dead, written_off
+            while True:
+                try:
+                    kind, key = membership.get_nowait()
+                except queue.Empty:
+                    return
+                try:
+                    service, process_id = keys.parse_alive(key)
+                except ValueError:
+                    drops.add("bad_alive_key")
+                    continue
+                if kind == zenoh.SampleKind.PUT:
+                    live.setdefault(service, set()).add(process_id)
+                    if service == "actor" and process_id not in credits:
+                        credits[process_id] = 0
+                    say(f"joined: {service} {process_id}")
+                    metric("membership", event="join", service=service, process_id=process_id)
+                else:
+                    live.get(service, set()).discard(process_id)
+                    if service == "actor" and process_id in credits:
+                        granted = credits.pop(process_id)
+                        credits_dead += granted
+                        written_off += max(0, granted - last_report_steps.get(process_id, 0))
+                    say(f"left: {service} {process_id}")
+                    metric("membership", event="leave", service=service, process_id=process_id)
+                    if service in learners and not live.get(service):
+                        learner_status.pop(service, None)  # its last status is not current any more
+
+        def handle_reports() -> bool:
+            """Count what arrived; True when the phase changed."""
+            changed = False
+            while True:
+                try:
+                    r = reports.get_nowait()
+                except queue.Empty:
+                    return changed
+                if (r.actor_id, r.episode_id) in seen:
+                    totals["duplicates"] += 1
+                    continue
+                seen.add((r.actor_id, r.episode_id))
+                last_report_steps[r.actor_id] = max(last_report_steps.get(r.actor_id, 0), r.actor_steps)
+                totals["received"] += 1
+                totals["steps"] += r.adversary_steps + r.protagonist_steps
+                totals["adversary_steps"] += r.adversary_steps
+                counted = (not r.is_eval and not clock.done and r.iteration == clock.iteration
+                           and r.phase == clock.phase)
+                if counted:
+                    counts[f"{r.iteration}/{r.phase}"] += 1
+                    totals["counted"] += 1
+                else:
+                    totals["uncounted"] += 1
+                metric("episode", actor_id=r.actor_id, episode_id=r.episode_id, iteration=r.iteration,
+                       phase=r.phase, counted=counted, protagonist_return=r.protagonist_return,
+                       adversary_return=r.adversary_return, success=r.success,
+                       adversary_steps=r.adversary_steps, protagonist_steps=r.protagonist_steps,
+                       adversary_version=r.adversary_version, protagonist_version=r.protagonist_version)
+                if counted and clock.record(r.iteration, r.phase):
+                    changed = True
+                    metric("phase", iteration=clock.iteration, phase=clock.phase, versions=versions(),
+                           counts=dict(counts))
+                    say(f"phase -> iteration {clock.iteration}, {clock.phase}; counts {dict(counts)}")
+                    if clock.done or (clock.phase == ADVERSARY or arl.adversary_episodes == 0):
+                        schedule_eval()
+                    announce()  # at once: actors tag their next steps with the new phase
+                persist()
+
+        pending_eval: list[dict[str, Any]] = []
+
+        def schedule_eval() -> None:
+            every = cfg.eval.every_iterations
+            if clock.done or (every and clock.iteration % every == 0):
+                pending_eval.append({"iteration": clock.iteration, "since": time.monotonic(),
+                                     "after_time": time.time(), "final": clock.done})
+
+        eval_env = make_env(cfg.env, render_mode="rgb_array")
+
+        def handed_over(since_wall: float) -> bool:
+            """The protagonist learner owes nothing and the coordinator holds the version it reports."""
+            st = learner_status.get("learner_protagonist")
+            if st is None:
+                return not live.get("learner_protagonist")  # gone: what we hold is final
+            return (st.time > since_wall and _counter(st, "backlog") < 1
+                    and versions()["protagonist"] >= _counter(st, "version"))
+
+        def run_evals() -> None:
+            nonlocal last_eval
+            while pending_eval:
+                job = pending_eval[0]
+                waited = time.monotonic() - job["since"]
+                if job["final"]:
+                    ready = not any(live.get(n) for n in learners) or waited > EXIT_TIMEOUT_S
+                else:
+                    ready = handed_over(job["after_time"]) or waited > HANDOVER_TIMEOUT_S
+                if not ready or keys.weights(PROTAGONIST) not in weights:
+                    return
+                pending_eval.pop(0)
+                held = weights[keys.weights(PROTAGONIST)]
+                policy = NumpyPolicy(held[2].tensors)
+                ev = evaluate(eval_env, lambda obs, policy=policy: policy.act(obs, deterministic=True))
+                ev.update(iteration=job["iteration"], protagonist_version=held[0], time=time.time())
+                evaluations.append(ev)
+                last_eval = ev
+                metric("eval", **{k: v for k, v in ev.items() if k not in ("per_start", "kind")})
+                say(f"eval after iteration {job['iteration']}: success {ev['success_rate']:.2f}, "
+                    f"return {ev['mean_return']:+.3f} (protagonist v{held[0]})")
+                persist()
+
+        say(f"ready: {arl.iterations} iterations of {arl.adversary_episodes} + {arl.protagonist_episodes} episodes")
+        if clock.done and not evaluations:
+            schedule_eval()
+        announce()
+        every_announce = Every(svc.status_every_s)
+        every_progress = Every(1.0)
+        every_flush = Every(1.0)
+        done_since: float | None = None
+        exit_code = 0
+        try:
+            while not stop.is_set():
+                handle_membership()
+                handle_reports()  # announces a phase change at once
+                if grant() or every_announce():
+                    announce()
+                run_evals()
+                if every_progress():
+                    metric("progress", iteration=clock.iteration, phase=clock.phase,
+                           episodes_in_phase=clock.episodes_in_phase, transitions_per_s=transitions_per_s(),
+                           updates_per_s=updates_per_s(), actors=len(live.get("actor", ())),
+                           versions=versions(), learners={n: dict(s.counters) for n, s in list(learner_status.items())})
+                if every_flush():
+                    metrics.flush()
+                if clock.done:
+                    done_since = done_since or time.monotonic()
+                    others = [s for s, ids in list(live.items()) if ids and s != SERVICE]
+                    if not pending_eval and not others:
+                        break
+                    if time.monotonic() - done_since > EXIT_TIMEOUT_S + 5:
+                        say(f"still there after the run ended: {others}; exiting anyway")
+                        exit_code = 1
+                        break
+                time.sleep(TICK_S)
+            if clock.done:
+                finish(run_dir, cfg, evaluations, totals, counts, eval_env, say)
+            persist()
+            announce()
+        finally:
+            metrics.close()
+            if board is not None:
+                board.close()
+            eval_env.close()
+            time.sleep(svc.linger_s)
+            token.undeclare()
+    return exit_code
+
+
+def finish(run_dir: Any, cfg: Any, evaluations: list[dict[str, Any]], totals: dict[str, int],
+           counts: Counter[str], eval_env: Any, say: Any) -> None:
+    """The run's results: evaluations, figures of the final evaluation, and the summary."""
+    write_json_atomic(run_dir / "evaluations.json", evaluations)
+    figures = write_figures(eval_env, evaluations[-1], run_dir) if evaluations else []
+    final = evaluations[-1] if evaluations else {}
+    summary = {"run_id": cfg.service.run_id, "iterations": cfg.arl.iterations, "counts": dict(counts),
+               "episodes": totals, "final_success_rate": final.get("success_rate"),
+               "final_mean_return": final.get("mean_return"), "figures": figures, "done": True}
+    write_json_atomic(run_dir / "summary.json", summary)
+    say(f"done: {totals['counted']} episodes counted ({totals['uncounted']} uncounted), final success "
+        f"{final.get('success_rate')}")
+
+
+def _tensorboard(log_dir: Any) -> Any:
+    """A TensorBoard writer when ``tensorboard`` is installed (it is not a dependency), else None."""
+    if importlib.util.find_spec("tensorboard") is None:
+        return None
+    from torch.utils.tensorboard import SummaryWriter  # only then: the coordinator is torch-free otherwise
+
+    return SummaryWriter(str(log_dir))
+
+
+def _counter(st: Status | None, name: str) -> float:
+    if st is None:
+        return 0.0
+    return float(st.counters.get(name, 0))
+
+
+__all__ = ["DONE", "SERVICE", "run"]

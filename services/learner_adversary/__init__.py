@@ -1,0 +1,1 @@
+"""The adversary learner service (see services/learner_loop.py)."""

@@ -1,0 +1,267 @@
+"""One role's learner process (``services.learner_protagonist`` / ``services.learner_adversary``).
+
+It owns one SAC agent and its replay buffer. The Zenoh callbacks only decode-or-drop and hand off to a
+queue; everything else happens in :func:`run`'s loop, which reads top to bottom:
+
+1. ingest every queued batch into the replay buffer (every transition, of every phase);
+2. each transition that was collected in this role's phase (its ``phase`` tag) owes
+   ``updates_per_step`` gradient steps once the buffer holds ``learning_starts`` -- the same rule as
+   :class:`common.arl.learner.RoleLearner`, so the updates-per-transition ratio is a setting and does
+   not depend on how many actors send; pay what is owed, a few updates at a time between ingests;
+3. publish the policy (and, for the protagonist, ``V_P``) every ``weights_every_updates`` updates, and
+   once more when nothing is owed any more and the phase is over: the hand-over of the final version;
+4. publish the status (counters the coordinator's flow control reads: ``ingested``, ``backlog``) and
+   write checkpoints atomically, every ``checkpoint_every_updates`` and at exit.
+
+The adversary's rewards are relabelled at sampling with the latest ``V_P`` received
+(:func:`common.arl.relabel.relabel_adversary`); until one has arrived it owes but does not update.
+It exits when the phase clock says ``done``, nothing is owed, and no transition came for a while.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import queue
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from common.arl.relabel import relabel_adversary
+from common.keys import RunKeys
+from common.messages import (
+    DropCounter,
+    PhaseAnnouncement,
+    Status,
+    TransitionBatch,
+    Weights,
+    decode_or_drop,
+    encode,
+)
+from common.sac.agent import SACAgent, set_torch_threads
+from common.sac.networks import value_net_from_arrays
+from common.sac.replay import ReplayBuffer
+from common.service_config import run_shape
+from common.zenoh_session import open_session
+from services.runtime import Every, Rate, ServiceArgs, env_dims, log, stop_event, write_json_atomic
+
+UPDATES_PER_TURN = 8
+"""Gradient steps between two looks at the queue: ingesting stays prompt while a backlog is paid."""
+REPUBLISH_S = 1.0
+"""A learner that has not published for this long sends its current weights again (same version)."""
+DRAIN_S = 1.0
+"""After ``done``: how long without a transition before the learner's work is over."""
+
+
+def run(args: ServiceArgs, role: str) -> int:
+    cfg, svc = args.config, args.config.service
+    service = f"learner_{role}"
+    pid = args.process_id
+    say = log(service, pid)
+    stop = stop_event()
+    keys = RunKeys(svc.run_id)
+    obs_dim, act_dim, _ = env_dims(cfg)
+    shape = run_shape(cfg, obs_dim, act_dim)
+    sac = cfg.protagonist if role == "protagonist" else cfg.adversary
+    seed = cfg.seed + (0 if role == "protagonist" else 1)
+    set_torch_threads(1)
+    agent = SACAgent(obs_dim, act_dim, sac, seed=seed)
+    buffer = ReplayBuffer(obs_dim, act_dim, sac.buffer_size, seed=seed)
+    ckpt_dir = args.run_dir / "checkpoints" / role
+    counters: dict[str, Any] = {"ingested": 0, "ingested_own_phase": 0, "learned_transitions": 0, "updates": 0,
+                                "version": 0, "value_version": 0, "batches": 0, "seq_gaps": 0}
+    owed = 0.0
+    if (ckpt_dir / "learner.json").is_file():  # resume
+        saved = json.loads((ckpt_dir / "learner.json").read_text())
+        agent.load_checkpoint(ckpt_dir / "agent.npz")
+        if (ckpt_dir / "replay.npz").is_file():
+            buffer = ReplayBuffer.load(ckpt_dir / "replay.npz")
+        counters.update(saved["counters"])
+        owed = float(saved["owed"])
+        say(f"resumed from {ckpt_dir}: {counters['updates']} updates, version {counters['version']}")
+
+    drops = DropCounter()
+    inbox: queue.Queue[TransitionBatch] = queue.Queue()
+    latest: dict[str, Any] = {"phase": None, "value": None, "value_version": -1}
+    staleness: list[int] = []
+    last_seq: dict[str, int] = {}
+    publish_lock = threading.Lock()
+
+    with open_session(svc.zenoh_client(args.connect)) as session:
+        def on_transitions(sample: zenoh.Sample) -> None:
+            msg = decode_or_drop(sample.payload.to_bytes(), shape, TransitionBatch, drops)
+            if msg is None:
+                return
+            if msg.role != role or keys.actor_of(sample.key_expr) != msg.actor_id:
+                drops.add("wrong_sender")
+                return
+            inbox.put(msg)
+
+        def on_phase(sample: zenoh.Sample) -> None:
+            msg = decode_or_drop(sample.payload.to_bytes(), shape, PhaseAnnouncement, drops)
+            if msg is not None and (latest["phase"] is None or msg.seq > latest["phase"].seq):
+                latest["phase"] = msg
+
+        def on_value(sample: zenoh.Sample) -> None:
+            msg = decode_or_drop(sample.payload.to_bytes(), shape, Weights, drops)
+            if msg is not None and msg.net == "value" and msg.version > latest["value_version"]:
+                latest["value"], latest["value_version"] = msg, msg.version
+
+        def status() -> Status:
+            return Status(run_id=svc.run_id, service=service, process_id=pid, time=time.time(),
+                          counters={**counters, "backlog": owed_transitions(), "queue": inbox.qsize(),
+                                    "buffer": len(buffer), "updates_per_s": rates["updates"],
+                                    "ingest_per_s": rates["ingest"],
+                                    "staleness_mean": float(np.mean(staleness)) if staleness else 0.0,
+                                    "staleness_max": int(max(staleness)) if staleness else 0},
+                          dropped=drops.snapshot(),
+                          info={"pid": os.getpid(), "role": role, "losses": dict(agent_losses)})
+
+        def on_status_query(query: zenoh.Query) -> None:
+            query.reply(keys.status(service, pid), encode(status(), shape.limits))
+
+        session.declare_subscriber(keys.transitions_sub(role), on_transitions)
+        session.declare_subscriber(keys.phase, on_phase)
+        if role == "adversary":
+            session.declare_subscriber(keys.value("protagonist"), on_value)
+        session.declare_queryable(keys.status(service, pid), on_status_query)
+        weights_pub = session.declare_publisher(keys.weights(role), congestion_control=zenoh.CongestionControl.BLOCK)
+        value_pub = session.declare_publisher(keys.value(role), congestion_control=zenoh.CongestionControl.BLOCK)
+        status_pub = session.declare_publisher(keys.status(service, pid))
+        token = session.liveliness().declare_token(keys.alive(service, pid))  # after the subscribers
+
+        def owed_transitions() -> float:
+            """Transitions whose updates are still owed (what flow control bounds)."""
+            return owed / sac.updates_per_step
+
+        def publish() -> None:
+            with publish_lock:
+                weights_pub.put(encode(Weights(run_id=svc.run_id, role=role, net="policy",  # type: ignore[arg-type]
+                                               version=counters["version"], tensors=agent.export_policy(),
+                                               meta={"activation": "relu", "squash": "tanh"}), shape.limits))
+                if role == "protagonist":
+                    counters["value_version"] = counters["version"]
+                    value_pub.put(encode(Weights(run_id=svc.run_id, role=role, net="value",  # type: ignore[arg-type]
+                                                 version=counters["value_version"], tensors=agent.export_value(),
+                                                 meta={"activation": "relu"}), shape.limits))
+
+        def checkpoint() -> None:
+            agent.save_checkpoint(ckpt_dir / "agent.npz")
+            if svc.checkpoint_replay:
+                buffer.save(ckpt_dir / "replay.npz")
+            write_json_atomic(ckpt_dir / "learner.json", {"counters": counters, "owed": owed, "time": time.time()})
+
+        # Late join: the current phase and V_P (the coordinator answers), then version 0 (or the resumed one).
+        for key in [keys.phase] + ([keys.value("protagonist")] if role == "adversary" else []):
+            for reply in session.get(key, timeout=1.0):
+                if reply.ok is not None:
+                    (on_phase if key == keys.phase else on_value)(reply.ok)
+        publish()
+        say(f"ready: obs_dim {obs_dim}, act_dim {act_dim}, updates_per_step {sac.updates_per_step}")
+
+        rates = {"updates": 0.0, "ingest": 0.0}
+        update_rate, ingest_rate = Rate(), Rate()
+        agent_losses: dict[str, float] = {}
+        every_status = Every(svc.status_every_s)
+        every_republish = Every(REPUBLISH_S)
+        since_publish = 0
+        since_checkpoint = 0
+        last_ingest = time.monotonic()
+        value_net = None
+        value_net_version = -1
+        while not stop.is_set():
+            # 1-2. ingest what came, and count what it owes
+            got = 0
+            while True:
+                try:
+                    batch = inbox.get(timeout=0.02 if owed < 1.0 and got == 0 else 0.0)
+                except queue.Empty:
+                    break
+                got += 1
+                counters["ingested"] += batch.n  # stale ones too: flow control counts them as done
+                last_ingest = time.monotonic()
+                if svc.max_staleness_versions and (
+                        counters["version"] - int(batch.policy_versions.min()) > svc.max_staleness_versions):
+                    drops.add("stale")
+                    continue
+                gap = batch.seq - last_seq.get(batch.actor_id, -1) - 1
+                counters["seq_gaps"] += max(0, gap)
+                last_seq[batch.actor_id] = batch.seq
+                buffer.add_batch(batch.obs, batch.actions, batch.rewards, batch.next_obs,
+                                 batch.terminated, batch.truncated)
+                counters["batches"] += 1
+                staleness.extend((counters["version"] - batch.policy_versions).tolist())
+                del staleness[:-1000]
+                if batch.phase == role:
+                    counters["ingested_own_phase"] += batch.n
+                    learnable = min(batch.n, max(0, len(buffer) - sac.learning_starts))
+                    counters["learned_transitions"] += learnable
+                    owed += learnable * sac.updates_per_step
+                if got >= 64:
+                    break
+
+            # 3. pay what is owed, a few updates per turn
+            if role == "adversary" and latest["value"] is not None and latest["value_version"] != value_net_version:
+                try:
+                    # the decoded arrays are read-only views of the message: torch wants its own copy
+                    value_net = value_net_from_arrays({k: np.array(v) for k, v in latest["value"].tensors.items()})
+                    value_net_version = latest["value_version"]
+                    counters["value_version"] = value_net_version
+                except ValueError:
+                    drops.add("bad_value_net")
+                    value_net_version = latest["value_version"]
+            n_updates = 0
+            can_update = role == "protagonist" or value_net is not None
+            while owed >= 1.0 and can_update and n_updates < UPDATES_PER_TURN:
+                sampled = buffer.sample(sac.batch_size)
+                if value_net is not None:
+                    sampled = relabel_adversary(sampled, value_net)
+                agent_losses = agent.update(sampled)
+                owed -= 1.0
+                n_updates += 1
+            counters["updates"] += n_updates
+            since_publish += n_updates
+            since_checkpoint += n_updates
+            phase = latest["phase"]
+            my_phase_over = phase is not None and phase.phase != role
+            if since_publish >= svc.weights_every_updates or (since_publish and owed < 1.0 and my_phase_over):
+                counters["version"] += 1
+                publish()
+                since_publish = 0
+                every_republish.next = time.monotonic() + REPUBLISH_S
+            elif every_republish():
+                publish()  # the same version again: whoever joined (or restarted) since gets it
+            if since_checkpoint >= svc.checkpoint_every_updates:
+                checkpoint()
+                since_checkpoint = 0
+            if every_status():
+                rates["updates"] = update_rate(counters["updates"])
+                rates["ingest"] = ingest_rate(counters["ingested"])
+                status_pub.put(encode(status(), shape.limits))
+            if (phase is not None and phase.phase == "done" and owed < 1.0 and inbox.empty()
+                    and time.monotonic() - last_ingest > DRAIN_S):
+                break
+
+        checkpoint()
+        status_pub.put(encode(status(), shape.limits))
+        say(f"stopping: {counters['ingested']} transitions ingested, {counters['updates']} updates, "
+            f"version {counters['version']}, dropped {drops.snapshot()}")
+        time.sleep(svc.linger_s)  # a closing session drops what is still queued (FACTS.md)
+        token.undeclare()
+    return 0
+
+
+def main(role: str) -> int:
+    from services.runtime import parser, service_args
+
+    service = f"learner_{role}"
+    args = parser(service, f"The {role} learner: replay buffer, SAC updates, versioned weights.").parse_args()
+    return run(service_args(service, args), role)
+
+
+__all__ = ["main", "run"]
+
+

@@ -1,0 +1,1 @@
+"""The protagonist learner service (see services/learner_loop.py)."""

@@ -1,0 +1,10 @@
+"""``python -m services.learner_protagonist --config CONFIG --connect tcp/HOST:7447``: the protagonist learner."""
+
+from __future__ import annotations
+
+import sys
+
+from services.learner_loop import main
+
+if __name__ == "__main__":
+    sys.exit(main("protagonist"))

@@ -1,0 +1,139 @@
+"""What every service process shares: its command line, stop signals, its env's dims, atomic JSON files.
+
+Each ``services/<name>/__main__.py`` parses :func:`service_args` and calls its ``run(args)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from common.envs.factory import make_env
+from common.envs.starts import horizon
+from common.service_config import ServiceRunConfig, load_service_config
+
+
+@dataclass
+class ServiceArgs:
+    """One service process: the run's config, where its files go, and how it joins Zenoh."""
+
+    config: ServiceRunConfig
+    run_dir: Path
+    connect: list[str] | None = None
+    """Zenoh endpoints to connect to (None: the config's ``service.zenoh.connect``)."""
+    process_id: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def parser(service: str, description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=f"python -m services.{service}", description=description)
+    p.add_argument("--config", required=True, help="the run's YAML config (e.g. configs/smoke.yaml)")
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint of the router, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--run-dir", default=None, help="where checkpoints and metrics go (default runs/<run_id>)")
+    p.add_argument("--id", default=None, help="this process's id (default: <service>-<host>-<pid>)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config value")
+    return p
+
+
+def service_args(service: str, args: argparse.Namespace) -> ServiceArgs:
+    cfg = load_service_config(args.config, args.set)
+    run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / cfg.service.run_id
+    pid = args.id or f"{service}-{os.uname().nodename.split('.')[0]}-{os.getpid()}"
+    return ServiceArgs(cfg, run_dir, args.connect, pid[:64])
+
+
+def stop_event() -> threading.Event:
+    """An event set by SIGINT or SIGTERM: services stop cleanly (flush, checkpoint, close the session)."""
+    stop = threading.Event()
+
+    def handler(signum: int, frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+    return stop
+
+
+def env_dims(cfg: ServiceRunConfig) -> tuple[int, int, int]:
+    """``(obs_dim, act_dim, horizon)`` of the run's env (built once, closed)."""
+    env = make_env(cfg.env)
+    try:
+        obs_space, act_space = env.observation_space, env.action_space
+        assert obs_space.shape is not None and act_space.shape is not None
+        obs_dim = int(max(1, int(_prod(obs_space.shape))))
+        act_dim = int(max(1, int(_prod(act_space.shape))))
+        return obs_dim, act_dim, horizon(env)
+    finally:
+        env.close()
+
+
+def _prod(shape: tuple[int, ...]) -> int:
+    n = 1
+    for d in shape:
+        n *= int(d)
+    return n
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    """Write JSON to ``path`` through a temporary file and a rename: readers never see half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(data, f, indent=1)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+class Every:
+    """True once every ``period_s`` (monotonic clock): periodic work inside one loop."""
+
+    def __init__(self, period_s: float) -> None:
+        self.period_s = period_s
+        self.next = 0.0
+
+    def __call__(self) -> bool:
+        now = time.monotonic()
+        if now < self.next:
+            return False
+        self.next = now + self.period_s
+        return True
+
+
+class Rate:
+    """A count's rate per second over the last window (for status counters)."""
+
+    def __init__(self, window_s: float = 2.0) -> None:
+        self.window_s = window_s
+        self.points: list[tuple[float, float]] = []
+
+    def __call__(self, count: float) -> float:
+        now = time.monotonic()
+        self.points.append((now, count))
+        while len(self.points) > 2 and self.points[0][0] < now - self.window_s:
+            self.points.pop(0)
+        (t0, c0), (t1, c1) = self.points[0], self.points[-1]
+        return (c1 - c0) / (t1 - t0) if t1 > t0 else 0.0
+
+
+def log(service: str, process_id: str) -> Callable[[str], None]:
+    """A printer for a service's log lines (``arl run`` sends them to ``RUN_DIR/logs/<id>.log``)."""
+
+    def emit(text: str) -> None:
+        print(f"{time.strftime('%H:%M:%S')} {process_id}: {text}", flush=True)
+
+    return emit

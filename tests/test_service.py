@@ -1,0 +1,360 @@
+"""The distributed service end to end: real processes, real Zenoh on 127.0.0.1 (multicast off).
+
+Each test runs ``arl run`` (or single services) as subprocesses with bounded waits, and checks what the
+run left in its directory and that every process it started has exited.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+import zenoh
+
+from common.keys import RunKeys
+from common.zenoh_session import loopback_client_config, open_session
+from services.launch import query_status
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "configs" / "smoke.yaml"
+RUN_TIMEOUT_S = 150
+
+
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+
+
+def arl_run(out: Path, *overrides: str, timeout: float = RUN_TIMEOUT_S) -> subprocess.CompletedProcess[str]:
+    args = [sys.executable, "-m", "common.cli", "run", str(SMOKE), "--out", str(out)]
+    for item in overrides:
+        args += ["--set", item]
+    return subprocess.run(args, cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=timeout)
+
+
+def processes_of(port: int) -> list[str]:
+    """Command lines of live processes that name the run's router endpoint (services and router)."""
+    needle = f"tcp/127.0.0.1:{port}"
+    found = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            cmd = (Path("/proc") / pid / "cmdline").read_bytes().replace(b"\0", b" ").decode()
+        except OSError:
+            continue
+        if needle in cmd and "pytest" not in cmd:
+            found.append(f"{pid}: {cmd}")
+    return found
+
+
+def metrics(out: Path) -> list[dict[str, Any]]:
+    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+
+
+def learner_counters(out: Path, role: str) -> dict[str, Any]:
+    return json.loads((out / "checkpoints" / role / "learner.json").read_text())["counters"]
+
+
+def transitions_sent(out: Path) -> int:
+    """What the actors say they sent, from their last log line."""
+    total = 0
+    for log in (out / "logs").glob("actor-*.log"):
+        found = re.findall(r"(\d+) transitions sent", log.read_text())
+        assert found, log
+        total += int(found[-1])
+    return total
+
+
+def check_complete_run(out: Path, proc: subprocess.CompletedProcess[str]) -> dict[str, Any]:
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    arl = cfg["arl"]
+    expected = {}
+    for i in range(arl["iterations"]):
+        if arl["adversary_episodes"]:
+            expected[f"{i}/adversary"] = arl["adversary_episodes"]
+        expected[f"{i}/protagonist"] = arl["protagonist_episodes"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["done"] and summary["counts"] == expected
+    counted: dict[str, int] = {}
+    for m in metrics(out):
+        if m["kind"] == "episode" and m["counted"]:
+            key = f"{m['iteration']}/{m['phase']}"
+            counted[key] = counted.get(key, 0) + 1
+    assert counted == expected  # exact, per phase: no episode lost, none counted twice
+    for role in ("protagonist", "adversary"):
+        for name in ("agent.npz", "replay.npz", "learner.json"):
+            assert (out / "checkpoints" / role / name).is_file()
+        assert learner_counters(out, role)["seq_gaps"] == 0
+    for name in ("evaluations.json", "heatmap.png", "evaluation.md", "coordinator_state.json"):
+        assert (out / name).is_file(), name
+    evals = [m for m in metrics(out) if m["kind"] == "eval"]
+    assert len(evals) == arl["iterations"] + 0  # every_iterations: 1 in smoke.yaml (the last one is the final)
+    assert processes_of(cfg["service"]["router_port"]) == []
+    return summary
+
+
+@pytest.mark.slow
+def test_smoke_run_with_two_actors_completes_with_exact_counts(tmp_path: Path) -> None:
+    t0 = time.monotonic()
+    proc = arl_run(tmp_path, "service.actors=2")
+    check_complete_run(tmp_path, proc)
+    ingested = sum(learner_counters(tmp_path, role)["ingested"] for role in ("protagonist", "adversary"))
+    assert ingested == transitions_sent(tmp_path)  # every transition sent reached its learner
+    joined = {m["process_id"] for m in metrics(tmp_path) if m["kind"] == "membership" and m["event"] == "join"}
+    assert {"actor-0", "actor-1", "learner_protagonist", "learner_adversary"} <= joined
+    assert "done." in proc.stdout
+    print(f"smoke run: {time.monotonic() - t0:.1f} s")
+
+
+def _utd_run(out: Path, actors: int) -> dict[str, dict[str, Any]]:
+    proc = arl_run(out, f"service.actors={actors}", "arl.iterations=2", "arl.adversary_episodes=8",
+                   "arl.protagonist_episodes=8", "protagonist.learning_starts=0", "adversary.learning_starts=0",
+                   "protagonist.updates_per_step=2.0", "adversary.updates_per_step=0.5",
+                   "service.max_lag_steps=48")
+    check_complete_run(out, proc)
+    return {role: learner_counters(out, role) for role in ("protagonist", "adversary")}
+
+
+@pytest.mark.slow
+def test_updates_per_transition_do_not_depend_on_the_number_of_actors(tmp_path: Path) -> None:
+    one = _utd_run(tmp_path / "one", 1)
+    three = _utd_run(tmp_path / "three", 3)
+    for role, ups in (("protagonist", 2.0), ("adversary", 0.5)):
+        ratios = []
+        for counters in (one[role], three[role]):
+            ratio = counters["updates"] / counters["ingested_own_phase"]
+            ratios.append(ratio)
+            assert ratio == pytest.approx(ups, rel=0.02, abs=1.0 / counters["ingested_own_phase"])
+        print(f"{role}: updates per transition, 1 actor {ratios[0]:.4f}, 3 actors {ratios[1]:.4f}")
+        assert ratios[0] == pytest.approx(ratios[1], rel=0.02)
+
+
+@pytest.mark.slow
+def test_an_actor_killed_mid_run_leaves_the_run_going_with_exact_counts(tmp_path: Path) -> None:
+    args = [sys.executable, "-m", "common.cli", "run", str(SMOKE), "--out", str(tmp_path), "--quiet",
+            "--set", "service.actors=3", "--set", "arl.iterations=3", "--set", "arl.adversary_episodes=10",
+            "--set", "arl.protagonist_episodes=10", "--set", "service.max_lag_steps=32"]
+    launcher = subprocess.Popen(args, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    killed = None
+    try:
+        deadline = time.monotonic() + 60
+        while (tmp_path / "config.yaml").is_file() is False and time.monotonic() < deadline:
+            time.sleep(0.1)
+        cfg = yaml.safe_load((tmp_path / "config.yaml").read_text())
+        keys = RunKeys(cfg["service"]["run_id"])
+        with open_session(loopback_client_config(cfg["service"]["router_port"])) as session:
+            while killed is None and time.monotonic() < deadline:
+                for st in query_status(session, keys, "actor", timeout_s=0.5):
+                    if st.process_id == "actor-1" and st.counters["steps"] > 20:
+                        os.kill(int(st.info["pid"]), signal.SIGKILL)
+                        killed = st
+                time.sleep(0.05)
+        assert killed is not None, "actor-1 never got going"
+        out, _ = launcher.communicate(timeout=RUN_TIMEOUT_S)
+    finally:
+        if launcher.poll() is None:
+            launcher.send_signal(signal.SIGINT)
+            launcher.wait(timeout=30)
+    summary = check_complete_run(tmp_path, subprocess.CompletedProcess(args, launcher.returncode, out, ""))
+    left = [m for m in metrics(tmp_path) if m["kind"] == "membership" and m["event"] == "leave"]
+    assert any(m["process_id"] == "actor-1" for m in left)
+    assert summary["episodes"]["duplicates"] == 0
+
+
+def _start(module: str, cfg_path: Path, port: int, run_dir: Path, pid: str) -> subprocess.Popen[bytes]:
+    return subprocess.Popen([sys.executable, "-m", module, "--config", str(cfg_path), "--connect",
+                             f"tcp/127.0.0.1:{port}", "--run-dir", str(run_dir), "--id", pid],
+                            cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+
+def _poisoned(data: bytes, good: bytes, bad: bytes) -> bytes:
+    """``data`` with the one occurrence of ``good`` replaced by ``bad`` (NaN where the encoder refuses it)."""
+    assert data.count(good) == 1
+    return data.replace(good, bad)
+
+
+@pytest.mark.slow
+def test_malformed_messages_are_dropped_counted_and_crash_nothing(tmp_path: Path, router_port: int) -> None:
+    import struct
+
+    import numpy as np
+
+    from common.messages import EpisodeReport, Status, TransitionBatch, encode
+
+    cfg = yaml.safe_load(SMOKE.read_text())
+    cfg["service"].update(run_id="junk", max_message_bytes=65536)
+    cfg_path = tmp_path / "config.yaml"
+    cfg_path.write_text(yaml.safe_dump(cfg))
+    keys = RunKeys("junk")
+    procs = {name: _start(f"services.{name}", cfg_path, router_port, tmp_path, name)
+             for name in ("learner_protagonist", "learner_adversary", "coordinator")}
+
+    def batch(obs_dim: int, reward: float = 0.0) -> TransitionBatch:
+        n = 4
+        return TransitionBatch(
+            run_id="junk", role="protagonist", actor_id="evil", seq=0, iteration=0, phase="protagonist",
+            episode_ids=np.zeros(n, np.int64), policy_versions=np.zeros(n, np.int64),
+            obs=np.zeros((n, obs_dim), np.float32), actions=np.zeros((n, 2), np.float32),
+            rewards=np.full(n, reward, np.float32), next_obs=np.zeros((n, obs_dim), np.float32),
+            terminated=np.zeros(n, bool), truncated=np.zeros(n, bool))
+
+    report = EpisodeReport(run_id="junk", actor_id="evil", episode_id=0, iteration=0, phase="adversary",
+                           is_eval=False, start="train", start_index=-1, protagonist_return=1234.5,
+                           adversary_return=0.0, success=False, terminated=False, adversary_steps=1,
+                           protagonist_steps=1, adversary_version=0, protagonist_version=0, actor_steps=2)
+    nan32, nan64 = struct.pack("<f", float("nan")), struct.pack(">d", float("nan"))
+    junk_transitions = [
+        b"\xc1 not msgpack",  # not_msgpack
+        b"\x00" * 100_000,  # too_large: over the run's 64 KiB limit (Zenoh's own limit is higher)
+        encode(batch(obs_dim=3)),  # bad_shape: the maze's observations have 2 numbers
+        _poisoned(encode(batch(2, 1234.5)), struct.pack("<f", 1234.5) * 4, nan32 * 4),  # non_finite
+        encode(report),  # unexpected_kind
+    ]
+    junk_episodes = [
+        b"\x93\x01\x02\x03",  # bad_type: a list, not a map
+        _poisoned(encode(report), struct.pack(">d", 1234.5), nan64),  # non_finite
+        encode(Status(run_id="other", service="x", process_id="y", time=0.0, counters={}, dropped={}, info={})),
+    ]
+    try:
+        with open_session(loopback_client_config(router_port)) as session:
+            deadline = time.monotonic() + 60
+            ready: set[str] = set()
+            while len(ready) < 3 and time.monotonic() < deadline:  # every service answers its status
+                ready = {st.service for st in query_status(session, keys, timeout_s=0.5)}
+                time.sleep(0.2)
+            assert len(ready) == 3, ready
+            block = zenoh.CongestionControl.BLOCK  # the default for put, DROP, loses messages in a burst
+            for data in junk_transitions:
+                session.put(keys.transitions("protagonist", "evil"), data, congestion_control=block)
+            for data in junk_episodes:
+                session.put(keys.episodes("evil"), data, congestion_control=block)
+            session.put(keys.transitions("protagonist", "mallory"), encode(batch(2)),  # actor_id is not the key's
+                        congestion_control=block)
+            expected_learner = {"not_msgpack", "too_large", "bad_shape", "non_finite", "unexpected_kind",
+                                "wrong_sender"}
+            expected_coordinator = {"bad_type", "non_finite", "wrong_run"}
+            seen: dict[str, dict[str, int]] = {}
+            while time.monotonic() < deadline:
+                seen = {st.service: dict(st.dropped) for st in query_status(session, keys, timeout_s=0.5)}
+                if (expected_learner <= set(seen.get("learner_protagonist", {}))
+                        and expected_coordinator <= set(seen.get("coordinator", {}))):
+                    break
+                time.sleep(0.2)
+            assert expected_learner <= set(seen["learner_protagonist"]), seen
+            assert expected_coordinator <= set(seen["coordinator"]), seen
+            assert all(v == 1 for v in seen["learner_protagonist"].values()), seen
+            assert all(p.poll() is None for p in procs.values())  # nothing crashed
+            coordinator = next(st for st in query_status(session, keys, "coordinator", timeout_s=1.0))
+            assert coordinator.counters["episodes_received"] == 0  # no junk was counted
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        codes = {name: p.wait(timeout=30) for name, p in procs.items()}
+    assert codes == {name: 0 for name in procs}
+
+
+def test_the_actor_does_not_import_torch() -> None:
+    code = ("import sys; import services.actor.loop, services.actor.__main__; "
+            "print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=_env(), capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_every_process_and_arl_status_reads_a_running_run(tmp_path: Path) -> None:
+    args = [sys.executable, "-m", "common.cli", "run", str(SMOKE), "--out", str(tmp_path), "--quiet",
+            "--set", "arl.iterations=1000"]
+    launcher = subprocess.Popen(args, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        status = None
+        while time.monotonic() < deadline:
+            if (tmp_path / "config.yaml").is_file():
+                status = subprocess.run([sys.executable, "-m", "common.cli", "status", str(tmp_path)], cwd=ROOT,
+                                        env=_env(), capture_output=True, text=True, timeout=60)
+                running = all(name in status.stdout for name in ("learner_protagonist", "actor-1", "coordinator"))
+                running = running and "episodes 0/" not in status.stdout
+                if status.returncode == 0 and running:
+                    break
+            time.sleep(0.5)
+        assert status is not None and status.returncode == 0, status
+        assert "coordinator" in status.stdout and "actor-1" in status.stdout, status.stdout
+        launcher.send_signal(signal.SIGINT)
+        out, _ = launcher.communicate(timeout=60)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait(timeout=10)
+    assert launcher.returncode == 130, out
+    cfg = yaml.safe_load((tmp_path / "config.yaml").read_text())
+    assert processes_of(cfg["service"]["router_port"]) == []
+    for log in (tmp_path / "logs").glob("*.log"):
+        assert "Traceback" not in log.read_text(), log
+    assert (tmp_path / "checkpoints" / "protagonist" / "agent.npz").is_file()  # written at the clean stop
+    state = json.loads((tmp_path / "coordinator_state.json").read_text())
+    assert state["totals"]["counted"] > 0
+
+
+@pytest.mark.slow
+def test_a_stopped_run_resumes_where_it_stood_with_exact_counts(tmp_path: Path) -> None:
+    overrides = ["arl.iterations=3", "arl.adversary_episodes=12", "arl.protagonist_episodes=12",
+                 "service.max_lag_steps=32", "service.envs_per_actor=2"]
+    args = [sys.executable, "-m", "common.cli", "run", str(SMOKE), "--out", str(tmp_path), "--quiet"]
+    for item in overrides:
+        args += ["--set", item]
+    launcher = subprocess.Popen(args, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    state_path = tmp_path / "coordinator_state.json"
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:  # stop it inside its first iteration's protagonist phase
+            if state_path.is_file() and json.loads(state_path.read_text())["clock"]["phase"] == "protagonist":
+                break
+            time.sleep(0.02)
+        launcher.send_signal(signal.SIGINT)
+        out, _ = launcher.communicate(timeout=60)
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait(timeout=10)
+    assert launcher.returncode == 130, out
+    stopped = json.loads(state_path.read_text())
+    assert stopped["clock"]["phase"] != "done" and not (tmp_path / "summary.json").exists()
+    proc = arl_run(tmp_path, *overrides)
+    check_complete_run(tmp_path, proc)
+    coordinator_log = (tmp_path / "logs" / "coordinator.log").read_text()
+    where = stopped["clock"]
+    assert f"resumed: iteration {where['iteration']}, phase {where['phase']}" in coordinator_log
+
+
+def test_service_config_rejects_unknown_keys_and_lists_every_error(tmp_path: Path) -> None:
+    from common.config import ConfigError
+    from common.service_config import ServiceConfig, load_service_config
+
+    data = yaml.safe_load(SMOKE.read_text())
+    data["service"].update(actors=0, bogus=1, run_id="no/slash", max_lag_steps=-1)
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError) as info:
+        load_service_config(path)
+    assert any(e.startswith("service.bogus: unknown key") for e in info.value.errors)
+    data["service"].pop("bogus")
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError) as info:
+        load_service_config(path)
+    text = "\n".join(info.value.errors)
+    for key in ("service.actors", "service.run_id", "service.max_lag_steps"):
+        assert key in text, text
+    assert load_service_config(ROOT / "configs" / "maze.yaml").service == ServiceConfig()  # no section: defaults
