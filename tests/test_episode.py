@@ -9,7 +9,7 @@ import pytest
 from common.arl.episode import (
     ADVERSARY,
     PROTAGONIST,
-    adversary_stored_reward,
+    adversary_terminal_reward,
     random_policy,
     run_episode,
     to_env_action,
@@ -63,24 +63,26 @@ def test_the_adversary_acts_first_then_the_protagonist_gets_a_fresh_horizon():
     env.close()
 
 
-def test_an_adversary_that_reaches_the_goal_ends_the_episode_as_a_truncation():
+def test_an_adversary_that_reaches_the_goal_ends_the_episode_and_pays_for_the_steps_it_had_left():
     env = _maze()
     sink = Recorder()
     result = run_episode(env, _const([0.0, 0.0]), _const([-1.0, 0.0]), adversary_horizon=5,
                          value=lambda obs: 0.75, sink=sink, seed=0)
     assert [r[0] for r in sink.rows] == [ADVERSARY, ADVERSARY]  # two cells to the goal
-    last = sink.rows[-1]
-    assert last[5] is False and last[6] is True  # bootstrapped: no escape from -V_P by ending early
-    assert last[3] == 0.0  # a success is no failure: c = 0
-    assert result.adversary_return == pytest.approx(-1.5)
+    first, last = sink.rows
+    assert first[3] == 0.0 and not first[5]  # an ordinary step: relabelled with -V_P(s') when sampled
+    assert last[5] is True and last[6] is False  # terminal for the adversary: no bootstrap from the goal
+    assert last[3] == pytest.approx(-1.0 * 4)  # the goal's reward on each of the 4 steps it had left
+    assert result.adversary_return == pytest.approx(-0.75 - 4.0)
     assert result.ended_by_adversary and result.protagonist_steps == 0 and not result.success
     env.close()
 
 
-def test_the_adversary_pays_for_a_failure_it_causes():
-    assert adversary_stored_reward(-12.5, terminated=True, success=False) == -12.5  # a collision
-    assert adversary_stored_reward(1.0, terminated=True, success=True) == 0.0  # the goal
-    assert adversary_stored_reward(-0.01, terminated=False, success=False) == 0.0  # an ordinary step
+def test_the_adversary_pays_for_a_failure_it_causes_and_ending_early_never_pays():
+    assert adversary_terminal_reward(-12.5, success=False, steps_left=7) == -12.5  # a collision: its penalty
+    assert adversary_terminal_reward(1.0, success=True, steps_left=7) == -7.0  # the goal
+    # with V_P <= 1 everywhere, going on for 7 steps earns at least -7: never less than ending it here
+    assert adversary_terminal_reward(1.0, success=True, steps_left=1) == -1.0
 
 
 def test_the_protagonist_alone_solves_from_the_start_and_reports_success():
@@ -117,3 +119,17 @@ def test_policy_actions_map_onto_the_env_box():
     actions = np.array([policy(None) for _ in range(500)])
     assert actions.shape == (500, 3) and actions.min() >= -1 and actions.max() <= 1
     assert actions.min() < -0.95 and actions.max() > 0.95
+
+
+def test_relabelling_puts_minus_v_p_on_ordinary_steps_and_keeps_terminal_rewards():
+    import torch
+
+    from common.arl.relabel import relabel_adversary
+    from common.sac.replay import Batch
+
+    next_obs = torch.tensor([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]])
+    batch = Batch(obs=torch.zeros(3, 2), actions=torch.zeros(3, 2), rewards=torch.tensor([0.0, -4.0, 0.0]),
+                  next_obs=next_obs, terminated=torch.tensor([0.0, 1.0, 0.0]), truncated=torch.tensor([0.0, 0.0, 1.0]))
+    out = relabel_adversary(batch, lambda x: x.sum(dim=1))  # V_P(s') = x + y
+    torch.testing.assert_close(out.rewards, torch.tensor([-3.0, -4.0, -11.0]))
+    torch.testing.assert_close(out.next_obs, next_obs)

@@ -7,18 +7,20 @@ Rules, chosen here and documented in ``docs/algorithm.md``:
 
 - Policies act in ``[-1, 1]^d``; :func:`to_env_action` maps that onto the env's box. Transitions store
   the policy-space action.
-- The adversary's reward is ``r_A = -V_P(s') + c``. The learner recomputes ``-V_P(s')`` whenever it
-  samples (``V_P`` keeps changing while the data sits in the replay buffer), so the transition handed to
-  the sink carries only ``c`` (:func:`adversary_stored_reward`); the full reward at collection time goes
-  into the episode's ``adversary_return``, for reports. ``c`` is 0, except when the adversary's step
-  ends the task in failure (a terminal step without success: a collision in disentangling): then ``c``
-  is that step's task reward, so the adversary pays what the crash would cost the protagonist and is never paid for it.
-- The adversary's transitions are never terminal for the adversary: its MDP has a fixed horizon, and
-  a task terminal it reaches (the maze's goal, a collision) ends the episode but is stored as a
-  truncation (bootstrapped). Were it terminal, ending the episode early would be a way to escape the
-  negative rewards ``-V_P`` of the states that follow, and an adversary learns within a few updates
-  to drive into the goal. Its last step within ``H_A`` is a truncation too.
-- When the adversary's step reaches a task terminal, the protagonist does not act in that episode.
+- The adversary's reward is ``r_A = -V_P(s')`` on every step that does not end the task. The learner
+  recomputes it whenever it samples (``V_P`` keeps changing while the data sits in the replay buffer),
+  so such a transition reaches the sink with reward 0; the value at collection time goes into the
+  episode's ``adversary_return``, for reports. Its last step within ``H_A`` is a truncation
+  (bootstrapped): the system goes on, the adversary just stops acting.
+- A step of the adversary that ends the task (:func:`adversary_terminal_reward`) ends the episode; the
+  protagonist does not act in it. For the adversary it is terminal, with a fixed reward that is never
+  relabelled: ``V_P`` means nothing in a state where the protagonist never acts, and bootstrapping from
+  it lets extrapolated values pull the adversary into the goal. A *success* (the maze's goal) scores
+  as if the protagonist earned the task's success reward ``r`` on each of the ``k`` adversary steps
+  left, ``-k * r``: ``V_P <= r`` wherever success pays ``r``, so this is no better than any way of
+  going on, and an adversary cannot escape the negative rewards ``-V_P`` ahead by ending the episode.
+  A *failure* (a collision in disentangling) scores the task's own penalty ``r``: the adversary pays
+  what the crash would cost the protagonist, and is never paid for crashing a robot.
 - The protagonist then acts from the adversary's last state with a fresh horizon, through
   ``reset(options={"start": "current"})`` (no physical reset), on the task's own reward.
 """
@@ -44,8 +46,8 @@ ValueFn = Callable[[np.ndarray], float]
 
 
 class Sink(Protocol):
-    """Receives each transition as it happens. For the adversary, ``reward`` is the part ``c`` that is
-    stored (:func:`adversary_stored_reward`); the learner adds ``-V_P(s')`` when it samples."""
+    """Receives each transition as it happens. For the adversary, ``reward`` is what is stored: 0 where
+    the learner puts ``-V_P(s')`` when it samples, the fixed terminal reward where the task ended."""
 
     def __call__(self, role: str, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray,
                  terminated: bool, truncated: bool) -> None: ...
@@ -64,9 +66,9 @@ class EpisodeResult:
     ended_by_adversary: bool
 
 
-def adversary_stored_reward(task_reward: float, terminated: bool, success: bool) -> float:
-    """The part ``c`` of the adversary's reward ``-V_P(s') + c`` that travels with its transition."""
-    return float(task_reward) if terminated and not success else 0.0
+def adversary_terminal_reward(task_reward: float, success: bool, steps_left: int) -> float:
+    """The adversary's fixed reward for a step that ended the task, ``steps_left`` counting this one."""
+    return -float(task_reward) * steps_left if success else float(task_reward)
 
 
 def to_env_action(action: np.ndarray, space: gym.spaces.Box) -> np.ndarray:
@@ -112,16 +114,20 @@ def run_episode(
         action = np.asarray(adversary(obs), dtype=np.float32)
         next_obs, reward, terminated, truncated, info = env.step(to_env_action(action, space))
         adv_steps += 1
-        extra = adversary_stored_reward(float(reward), bool(terminated), bool(info.get("success", False)))
-        adv_reward = extra - (float(value(next_obs)) if value is not None else 0.0)
-        adv_return += adv_reward
-        ends = bool(terminated) or t == adversary_horizon - 1
+        last = t == adversary_horizon - 1
+        if terminated:
+            stored = adversary_terminal_reward(float(reward), bool(info.get("success", False)),
+                                               adversary_horizon - t)
+            adv_return += stored
+        else:
+            stored = 0.0  # -V_P(s') is added by the learner when it samples
+            adv_return -= float(value(next_obs)) if value is not None else 0.0
         if sink is not None:
-            sink(ADVERSARY, obs, action, extra, next_obs, False, ends)
+            sink(ADVERSARY, obs, action, stored, next_obs, bool(terminated), bool(last and not terminated))
         obs = next_obs
         if terminated:
             return EpisodeResult(start, adv_steps, 0, adv_return, 0.0, False, True)
-        if truncated and not ends:
+        if truncated and not last:
             raise RuntimeError("the env truncated during the adversary's steps; its horizon is too short")
 
     if adversary_horizon > 0:
