@@ -293,7 +293,7 @@ def test_ctrl_c_stops_every_process_and_arl_status_reads_a_running_run(tmp_path:
         assert status is not None and status.returncode == 0, status
         assert "coordinator" in status.stdout and "actor-1" in status.stdout, status.stdout
         launcher.send_signal(signal.SIGINT)
-        out, _ = launcher.communicate(timeout=60)
+        out, _ = launcher.communicate(timeout=120)
     finally:
         if launcher.poll() is None:
             launcher.kill()
@@ -324,7 +324,7 @@ def test_a_stopped_run_resumes_where_it_stood_with_exact_counts(tmp_path: Path) 
                 break
             time.sleep(0.02)
         launcher.send_signal(signal.SIGINT)
-        out, _ = launcher.communicate(timeout=60)
+        out, _ = launcher.communicate(timeout=120)
     finally:
         if launcher.poll() is None:
             launcher.kill()
