@@ -6,13 +6,13 @@ arrays, so loading a file can never execute code.
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from common.atomic import atomic_write
 
 
 def save_npz(path: str | Path, arrays: Mapping[str, np.ndarray]) -> None:
@@ -21,22 +21,11 @@ def save_npz(path: str | Path, arrays: Mapping[str, np.ndarray]) -> None:
     The data goes to a temporary file in the same directory, is flushed and fsynced, then renamed over
     ``path``: a reader sees either the old file or the complete new one, never a partial write.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     for key, value in arrays.items():
         if np.asarray(value).dtype == object:
             raise TypeError(f"{key}: object arrays cannot be saved without pickle")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            named: dict[str, Any] = {k: np.asarray(v) for k, v in arrays.items()}
-            np.savez(f, **named)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    named: dict[str, Any] = {k: np.asarray(v) for k, v in arrays.items()}
+    atomic_write(path, lambda f: np.savez(f, **named))
 
 
 def load_npz(path: str | Path) -> dict[str, np.ndarray]:
