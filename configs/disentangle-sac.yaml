@@ -21,3 +21,5 @@ protagonist:
   updates_per_step: 5.0
 eval:
   every_iterations: 10
+service:
+  run_id: disentangle-sac          # arl run: runs/disentangle-sac/, keys under arl/disentangle-sac/

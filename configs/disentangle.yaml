@@ -30,3 +30,5 @@ adversary:
   updates_per_step: 5.0
 eval:
   every_iterations: 10
+service:
+  run_id: disentangle          # arl run: runs/disentangle/, keys under arl/disentangle/

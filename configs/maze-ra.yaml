@@ -21,3 +21,5 @@ protagonist:
   updates_per_step: 1.0
 eval:
   every_iterations: 5
+service:
+  run_id: maze-ra          # arl run: runs/maze-ra/, keys under arl/maze-ra/

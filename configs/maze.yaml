@@ -31,3 +31,5 @@ adversary:
   updates_per_step: 1.0
 eval:
   every_iterations: 5
+service:
+  run_id: maze          # arl run: runs/maze/, keys under arl/maze/
