@@ -128,7 +128,10 @@ def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: st
     def on_term(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 
+    # Set SIGINT too: a shell that starts a command in the background (and CI may) leaves SIGINT
+    # ignored, and Python then installs no KeyboardInterrupt handler of its own.
     previous = signal.signal(signal.SIGTERM, on_term)
+    previous_int = signal.signal(signal.SIGINT, on_term)
     try:
         if not _wait_port(port, 15.0):
             raise RuntimeError(f"the Zenoh router did not come up on {ep}; see {logs / 'router.log'}")
@@ -165,6 +168,7 @@ def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: st
         say("arl run: stopping every service ...")
     finally:
         signal.signal(signal.SIGTERM, previous)
+        signal.signal(signal.SIGINT, previous_int)
         _stop(children)
         _stop([router])
         for c in [*children, router]:

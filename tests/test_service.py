@@ -357,4 +357,6 @@ def test_service_config_rejects_unknown_keys_and_lists_every_error(tmp_path: Pat
     text = "\n".join(info.value.errors)
     for key in ("service.actors", "service.run_id", "service.max_lag_steps"):
         assert key in text, text
-    assert load_service_config(ROOT / "configs" / "maze.yaml").service == ServiceConfig()  # no section: defaults
+    del data["service"]
+    path.write_text(yaml.safe_dump(data))
+    assert load_service_config(path).service == ServiceConfig()  # no section: the defaults

@@ -304,9 +304,11 @@ def run(args: ServiceArgs) -> int:
                        adversary_version=r.adversary_version, protagonist_version=r.protagonist_version)
                 if counted and clock.record(r.iteration, r.phase):
                     changed = True
+                    ended = f"{r.iteration}/{r.phase}"
                     metric("phase", iteration=clock.iteration, phase=clock.phase, versions=versions(),
-                           counts=dict(counts))
-                    say(f"phase -> iteration {clock.iteration}, {clock.phase}; counts {dict(counts)}")
+                           ended=ended, ended_episodes=counts[ended])
+                    say(f"phase -> iteration {clock.iteration}, {clock.phase}; {ended} ended with "
+                        f"{counts[ended]} episodes")
                     if clock.done or (clock.phase == ADVERSARY or arl.adversary_episodes == 0):
                         schedule_eval()
                     announce()  # at once: actors tag their next steps with the new phase
