@@ -71,11 +71,22 @@ def adversary_terminal_reward(task_reward: float, success: bool, steps_left: int
     return -float(task_reward) * steps_left if success else float(task_reward)
 
 
+def action_mapper(space: gym.spaces.Box) -> Callable[[np.ndarray], np.ndarray]:
+    """The affine, clipping map from ``[-1, 1]^d`` onto the box ``space`` (bounds read once, not per step)."""
+    low = space.low.astype(np.float64)
+    half_range = 0.5 * (space.high.astype(np.float64) - low)
+    dtype = space.dtype
+
+    def to_env(action: np.ndarray) -> np.ndarray:
+        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        return (low + (a + 1.0) * half_range).astype(dtype)
+
+    return to_env
+
+
 def to_env_action(action: np.ndarray, space: gym.spaces.Box) -> np.ndarray:
     """Map a policy action in ``[-1, 1]^d`` onto the box ``space`` (affine; clipped)."""
-    a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
-    low, high = space.low.astype(np.float64), space.high.astype(np.float64)
-    return (low + (a + 1.0) * 0.5 * (high - low)).astype(space.dtype)
+    return action_mapper(space)(action)
 
 
 def random_policy(act_dim: int, rng: np.random.Generator) -> Policy:
@@ -100,6 +111,7 @@ def run_episode(
     """
     space = env.action_space
     assert isinstance(space, gym.spaces.Box)
+    to_env = action_mapper(space)
     H_P = horizon(env)
     if adversary_horizon > H_P:
         raise ValueError(f"adversary_horizon {adversary_horizon} exceeds the env's horizon {H_P}")
@@ -112,7 +124,7 @@ def run_episode(
     for t in range(adversary_horizon):
         assert adversary is not None
         action = np.asarray(adversary(obs), dtype=np.float32)
-        next_obs, reward, terminated, truncated, info = env.step(to_env_action(action, space))
+        next_obs, reward, terminated, truncated, info = env.step(to_env(action))
         adv_steps += 1
         last = t == adversary_horizon - 1
         if terminated:
@@ -137,7 +149,7 @@ def run_episode(
     success = False
     for _ in range(H_P):
         action = np.asarray(protagonist(obs), dtype=np.float32)
-        next_obs, reward, terminated, truncated, info = env.step(to_env_action(action, space))
+        next_obs, reward, terminated, truncated, info = env.step(to_env(action))
         steps += 1
         truncated = bool(truncated) or steps == H_P
         ret += float(reward)
