@@ -47,7 +47,7 @@ import numpy as np
 
 from common.keys import ROLES, is_valid_id
 
-SCHEMA_VERSION: Final = 1
+SCHEMA_VERSION: Final = 2
 """The wire schema version. Any change to the wire format (a field added, removed, renamed, retyped or
 given a new meaning) bumps it; a decoder accepts only :data:`SUPPORTED_SCHEMAS`."""
 
@@ -284,6 +284,9 @@ class PhaseAnnouncement:
     """Current version of the protagonist's value net ``V_P``."""
     credits: Mapping[str, int] | None
     """Actor id -> cumulative training step allowance, or ``None`` (free-running)."""
+    tickets: Mapping[str, int] | None
+    """Actor id -> how many training episodes it may have started in this ``(iteration, phase)``, or
+    ``None`` (free-running: start episodes until the phase changes)."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -618,6 +621,9 @@ def _decode_phase(o: dict[str, Any], expect: RunShape) -> PhaseAnnouncement:
     credits = o["credits"]
     if credits is not None:
         credits = {k: _int(v, "credits[]") for k, v in _map(credits, "credits").items()}
+    tickets = o["tickets"]
+    if tickets is not None:
+        tickets = {k: _int(v, "tickets[]") for k, v in _map(tickets, "tickets").items()}
     msg = PhaseAnnouncement(
         run_id=o["run_id"],
         seq=_int(o["seq"], "seq"),
@@ -630,6 +636,7 @@ def _decode_phase(o: dict[str, Any], expect: RunShape) -> PhaseAnnouncement:
         protagonist_version=_int(o["protagonist_version"], "protagonist_version"),
         value_version=_int(o["value_version"], "value_version"),
         credits=credits,
+        tickets=tickets,
     )
     _check_phase(msg)
     return msg
@@ -778,6 +785,10 @@ def _check_phase(m: PhaseAnnouncement) -> None:
         for actor_id, credit in m.credits.items():
             _check_id(actor_id, "credits key")
             _check_range(credit, f"credits[{actor_id}]")
+    if m.tickets is not None:
+        for actor_id, count in m.tickets.items():
+            _check_id(actor_id, "tickets key")
+            _check_range(count, f"tickets[{actor_id}]")
 
 
 def _check_scalar(v: Any, name: str, lim: Limits) -> None:
@@ -869,8 +880,11 @@ def _to_wire(msg: Message, lim: Limits) -> dict[str, Any]:
         case Weights():
             wire["tensors"] = {name: _wire_array(t, "float32") for name, t in m.tensors.items()}
             wire["meta"] = dict(m.meta)
-        case PhaseAnnouncement() if m.credits is not None:
-            wire["credits"] = dict(m.credits)
+        case PhaseAnnouncement():
+            if m.credits is not None:
+                wire["credits"] = dict(m.credits)
+            if m.tickets is not None:
+                wire["tickets"] = dict(m.tickets)
         case Status():
             wire["counters"] = dict(m.counters)
             wire["dropped"] = dict(m.dropped)
@@ -936,6 +950,10 @@ def _norm_phase(msg: PhaseAnnouncement, lim: Limits) -> PhaseAnnouncement:
     if msg.credits is not None:
         _enc_len(msg.credits, "credits", lim)
         credits = {_enc_str(k, "credits key"): _enc_int(v, "credits[]") for k, v in msg.credits.items()}
+    tickets = None
+    if msg.tickets is not None:
+        _enc_len(msg.tickets, "tickets", lim)
+        tickets = {_enc_str(k, "tickets key"): _enc_int(v, "tickets[]") for k, v in msg.tickets.items()}
     m = PhaseAnnouncement(
         run_id=_enc_id(msg.run_id, "run_id"),
         seq=_enc_int(msg.seq, "seq"),
@@ -948,6 +966,7 @@ def _norm_phase(msg: PhaseAnnouncement, lim: Limits) -> PhaseAnnouncement:
         protagonist_version=_enc_int(msg.protagonist_version, "protagonist_version"),
         value_version=_enc_int(msg.value_version, "value_version"),
         credits=credits,
+        tickets=tickets,
     )
     _check_phase(m)
     return m

@@ -72,6 +72,7 @@ def phase(**changes: Any) -> PhaseAnnouncement:
     fields: dict[str, Any] = dict(
         run_id=RUN, seq=42, iteration=1, iterations=10, phase="adversary", quota=100, counted=17,
         adversary_version=4, protagonist_version=5, value_version=5, credits={"actor-0": 5000, "actor-1": 4800},
+        tickets={"actor-0": 3, "actor-1": 2},
     )
     fields.update(changes)
     return PhaseAnnouncement(**fields)
@@ -152,8 +153,9 @@ def test_episode_round_trip_with_every_start_form() -> None:
     assert numpy_start == (1.0, 2.5)
 
 
-def test_phase_round_trip_with_and_without_credits() -> None:
-    for msg in [phase(), phase(credits=None), phase(credits={}), phase(phase="done", quota=0)]:
+def test_phase_round_trip_with_and_without_credits_and_tickets() -> None:
+    for msg in [phase(), phase(credits=None), phase(credits={}), phase(tickets=None), phase(tickets={}),
+                phase(credits=None, tickets=None), phase(phase="done", quota=0)]:
         assert decode_as(encode(msg), SHAPE, PhaseAnnouncement) == msg
 
 
@@ -230,6 +232,9 @@ def test_numpy_scalars_are_accepted_when_encoding() -> None:
         (episode(success=1), "bad_type"),
         (phase(credits={"a*": 3}), "bad_value"),
         (phase(credits={"a": -3}), "bad_value"),
+        (phase(tickets={"a*": 3}), "bad_value"),
+        (phase(tickets={"a": -1}), "bad_value"),
+        (phase(tickets={"a": 1.5}), "bad_type"),
         (weights(tensors={"w": np.zeros(3)}), "bad_dtype"),
         (weights(tensors={"w": np.zeros(3, np.float16)}), "bad_dtype"),
         (weights(tensors={}), "bad_value"),

@@ -1,8 +1,9 @@
 """The actor: runs ARL episodes with the latest policies and sends what it saw. Torch-free on purpose.
 
-One process, one Zenoh session, ``envs_per_actor`` env threads. Per episode (``common.arl.episode``):
-the adversary for ``H_A`` steps from ``mu_R``, then the protagonist for ``H_P`` steps. Before every step
-the acting thread (in :meth:`Gate.before_step`):
+One process, one Zenoh session, ``envs_per_actor`` env threads. An episode starts only on a ticket of
+the coordinator's (:meth:`Shared.take_ticket`), and belongs to the ``(iteration, phase)`` of its ticket.
+Per episode (``common.arl.episode``): the adversary for ``H_A`` steps from ``mu_R``, then the
+protagonist for ``H_P`` steps. Before every step the acting thread (``before_step``):
 
 1. waits while the coordinator's credit does not allow another training step (flow control; it sends
    its unsent transitions first, so the learners can catch up on them);
@@ -90,6 +91,10 @@ class Shared:
     episodes_reported: int = 0
     episodes_abandoned: int = 0
     next_episode: int = 0
+    started: dict[tuple[int, str], int] = field(default_factory=dict)
+    """Training episodes started in the current ``(iteration, phase)``: what tickets are compared with."""
+    ticket_waits: int = 0
+    ticket_wait_s: float = 0.0
     waits: int = 0
     wait_s: float = 0.0
     transitions_sent: int = 0
@@ -102,6 +107,28 @@ class Shared:
             if self.phase is None or msg.seq > self.phase.seq:
                 self.phase = msg
                 self.lock.notify_all()
+
+    def take_ticket(self, stop: threading.Event) -> tuple[int, str] | None:
+        """Wait (lock held) for a ticket to start an episode; its ``(iteration, phase)``, or None at the end."""
+        t0 = time.monotonic()
+        waited = False
+        try:
+            while not stop.is_set():
+                p = self.phase
+                if p is None or p.phase == "done":
+                    return None
+                tag = (p.iteration, p.phase)
+                n = self.started.get(tag, 0)
+                if p.tickets is None or n < p.tickets.get(self.actor_id, 0):
+                    self.started = {tag: n + 1}  # only the current phase's count matters
+                    return tag
+                waited = True
+                self.lock.wait(0.1)
+            return None
+        finally:
+            if waited:
+                self.ticket_waits += 1
+                self.ticket_wait_s += time.monotonic() - t0
 
     def allowed(self) -> bool:
         """Whether one more training step is within the credit (call with the lock held)."""
@@ -168,7 +195,8 @@ def run(args: ServiceArgs) -> int:
             return Status(
                 run_id=svc.run_id, service=SERVICE, process_id=actor_id, time=time.time(),
                 counters={"steps": shared.steps, "episodes": shared.episodes_reported,
-                          "episodes_abandoned": shared.episodes_abandoned, "credit_waits": shared.waits,
+                          "episodes_abandoned": shared.episodes_abandoned, "ticket_waits": shared.ticket_waits,
+                          "ticket_wait_s": shared.ticket_wait_s, "credit_waits": shared.waits,
                           "credit_wait_s": shared.wait_s, "transitions_sent": shared.transitions_sent,
                           "batches_sent": shared.batches_sent,
                           "weight_swaps": sum(s.swaps for s in shared.slots.values()),
@@ -253,7 +281,6 @@ def run(args: ServiceArgs) -> int:
                     tag = (p.iteration, p.phase)
                 shared.slots[role].refresh(cfg.seed)
                 env.role = role
-                current.setdefault("episode_tag", tag)  # an episode belongs to the phase of its first step
                 current["tag"] = tag
                 return tag
 
@@ -287,12 +314,14 @@ def run(args: ServiceArgs) -> int:
             try:
                 while not stop.is_set():
                     with shared.lock:
-                        if _done(shared):
+                        ticket = shared.take_ticket(stop)
+                        if ticket is None:
                             break
                         episode_id = shared.next_episode
                         shared.next_episode += 1
                     current.clear()
-                    current.update(episode=episode_id, last_version={PROTAGONIST: 0, ADVERSARY: 0})
+                    current.update(episode=episode_id, episode_tag=ticket,
+                                   last_version={PROTAGONIST: 0, ADVERSARY: 0})
                     env.returns = {PROTAGONIST: 0.0, ADVERSARY: 0.0}
                     try:
                         result = run_episode(env, protagonist, adversary, cfg.arl.adversary_horizon, None, sink,

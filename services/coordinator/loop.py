@@ -9,6 +9,10 @@ One loop (:func:`run`), ticking every ~20 ms; the Zenoh callbacks only decode-or
   ``(actor_id, episode_id)``).
 - **Announcements**: at every phase change and every ``status_every_s``: iteration, phase, quota,
   counted, the current versions (of the weights the coordinator holds), and the credits.
+- **Episode admission** (tickets, docs/protocol.md section 8): the live actors together never hold more
+  tickets than the phase still needs (``quota - counted``), at most ``envs_per_actor`` unfinished each,
+  so a phase runs exactly its quota whatever the number of actors; the tickets of an actor that leaves
+  go to the others.
 - **Flow control** (credits, see docs/protocol.md section 8): the actors together may be at most
   ``max_lag_steps`` training steps ahead of what the learners have ingested and paid the updates for
   (``ingested - backlog`` in their status). New allowance is shared evenly among the live actors;
@@ -83,6 +87,9 @@ def run(args: ServiceArgs) -> int:
               "adversary_steps": 0}
     seq = 0
     evaluations: list[dict[str, Any]] = []
+    # Tickets of the current (iteration, phase): issued to each actor, and its episodes counted.
+    issued: dict[str, int] = {}
+    reported: Counter[str] = Counter()
     if state_path.is_file():
         saved = json.loads(state_path.read_text())
         for name in ("iteration", "phase", "episodes_in_phase"):
@@ -91,13 +98,16 @@ def run(args: ServiceArgs) -> int:
         totals.update(saved["totals"])
         seq = int(saved["seq"]) + 1
         evaluations = list(saved.get("evaluations", []))
+        issued.update(saved.get("tickets", {}).get("issued", {}))
+        reported.update(saved.get("tickets", {}).get("reported", {}))
         say(f"resumed: iteration {clock.iteration}, phase {clock.phase}, {totals['counted']} episodes counted")
 
     def persist() -> None:
         write_json_atomic(state_path, {
             "clock": {"iteration": clock.iteration, "phase": clock.phase,
                       "episodes_in_phase": clock.episodes_in_phase},
-            "counts": dict(counts), "totals": totals, "seq": seq, "evaluations": evaluations})
+            "counts": dict(counts), "totals": totals, "seq": seq, "evaluations": evaluations,
+            "tickets": {"issued": issued, "reported": dict(reported)}})
 
     drops = DropCounter()
     reports: queue.Queue[EpisodeReport] = queue.Queue()
@@ -112,6 +122,26 @@ def run(args: ServiceArgs) -> int:
     last_report_steps: dict[str, int] = {}
     seen: set[tuple[str, int]] = set()
     last_eval: dict[str, Any] = evaluations[-1] if evaluations else {}
+
+    def outstanding(actor: str) -> int:
+        return max(0, issued.get(actor, 0) - reported[actor])
+
+    def issue_tickets() -> bool:
+        """Hand out what the phase still needs to the live actors, fewest unfinished first; True if any."""
+        if svc.free_running or clock.done or not credits:
+            return False
+        free = clock.quota - clock.episodes_in_phase - sum(outstanding(a) for a in credits)
+        given = False
+        while free > 0:
+            open_ = [a for a in credits if outstanding(a) < svc.envs_per_actor]
+            if not open_:
+                break
+            actor = min(open_, key=lambda a: (outstanding(a), issued.get(a, 0), a))
+            issued[actor] = issued.get(actor, 0) + 1
+            free -= 1
+            given = True
+        return given
+
     metrics = (run_dir / "metrics.jsonl").open("a")
     board = _tensorboard(run_dir / "tensorboard")
 
@@ -169,7 +199,8 @@ def run(args: ServiceArgs) -> int:
                 counters={"iteration": clock.iteration, "episodes_in_phase": clock.episodes_in_phase,
                           "quota": clock.quota, "seq": seq, **{f"episodes_{k}": v for k, v in totals.items()},
                           "actors": len(live.get("actor", ())), "transitions_per_s": transitions_per_s(),
-                          "updates_per_s": updates_per_s(), "credit_pool": sum(credits.values()),
+                          "tickets_out": sum(outstanding(a) for a in list(credits)),
+                          "updates_per_s": updates_per_s(), "credit_pool": sum(list(credits.values())),
                           "staleness_mean": _counter(p, "staleness_mean") if clock.phase != ADVERSARY
                           else _counter(a, "staleness_mean")},
                 dropped=drops.snapshot(),
@@ -218,7 +249,8 @@ def run(args: ServiceArgs) -> int:
                 else clock.iteration, iterations=arl.iterations, phase=clock.phase, quota=clock.quota,
                 counted=clock.episodes_in_phase, adversary_version=v["adversary"],
                 protagonist_version=v["protagonist"], value_version=v["value"],
-                credits=None if svc.free_running else dict(credits))
+                credits=None if svc.free_running else dict(credits),
+                tickets=None if svc.free_running else dict(issued))
             data = encode(msg, shape.limits)
             announcement[keys.phase] = data
             phase_pub.put(data)
@@ -295,6 +327,7 @@ def run(args: ServiceArgs) -> int:
                 if counted:
                     counts[f"{r.iteration}/{r.phase}"] += 1
                     totals["counted"] += 1
+                    reported[r.actor_id] += 1
                 else:
                     totals["uncounted"] += 1
                 metric("episode", actor_id=r.actor_id, episode_id=r.episode_id, iteration=r.iteration,
@@ -304,6 +337,9 @@ def run(args: ServiceArgs) -> int:
                        adversary_version=r.adversary_version, protagonist_version=r.protagonist_version)
                 if counted and clock.record(r.iteration, r.phase):
                     changed = True
+                    issued.clear()  # tickets are per (iteration, phase)
+                    reported.clear()
+                    issue_tickets()
                     ended = f"{r.iteration}/{r.phase}"
                     metric("phase", iteration=clock.iteration, phase=clock.phase, versions=versions(),
                            ended=ended, ended_episodes=counts[ended])
@@ -368,7 +404,7 @@ def run(args: ServiceArgs) -> int:
             while not stop.is_set():
                 handle_membership()
                 handle_reports()  # announces a phase change at once
-                if grant() or every_announce():
+                if grant() | issue_tickets() or every_announce():
                     announce()
                 run_evals()
                 if every_progress():
