@@ -30,6 +30,7 @@ from common.keys import RunKeys
 from common.messages import RunShape, Status, decode_as
 from common.service_config import ServiceRunConfig, load_service_config
 from common.zenoh_session import ZenohConfig, endpoint, open_session
+from services.runtime import PARENT_PID_ENV
 
 STOP_TIMEOUT_S = 15.0
 """How long a service may take to stop cleanly before it is killed."""
@@ -62,7 +63,8 @@ def _wait_port(port: int, timeout_s: float) -> bool:
 def _start(name: str, module: str, argv: list[str], logs: Path) -> Child:
     log = (logs / f"{name}.log").open("wb")
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
-    env = {**os.environ, "PYTHONPATH": path, "PYTHONUNBUFFERED": "1"}
+    # PARENT_PID_ENV: the service stops (SIGTERM) when this launcher dies, even by SIGKILL.
+    env = {**os.environ, "PYTHONPATH": path, "PYTHONUNBUFFERED": "1", PARENT_PID_ENV: str(os.getpid())}
     # A new session: the terminal's Ctrl-C reaches only this launcher, which stops the services in order.
     process = subprocess.Popen([sys.executable, "-m", module, *argv], stdout=log, stderr=subprocess.STDOUT,
                                cwd=os.getcwd(), env=env, start_new_session=True)

@@ -6,9 +6,11 @@ Each ``services/<name>/__main__.py`` parses :func:`service_args` and calls its `
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -55,13 +57,39 @@ def service_args(service: str, args: argparse.Namespace) -> ServiceArgs:
 def stop_event() -> threading.Event:
     """An event set by SIGINT or SIGTERM: services stop cleanly (flush, checkpoint, close the session)."""
     stop = threading.Event()
+    # The handler only writes a byte; a thread sets the event. ``stop.set()`` in the handler itself can
+    # deadlock: the handler runs in the main thread, which may be inside ``stop.wait()`` holding the
+    # event's lock at that moment (seen: a router that never exited after SIGTERM).
+    read_fd, write_fd = os.pipe()
+
+    def relay() -> None:
+        os.read(read_fd, 1)
+        stop.set()
+
+    threading.Thread(target=relay, name="stop-signal", daemon=True).start()
 
     def handler(signum: int, frame: object) -> None:
-        stop.set()
+        os.write(write_fd, b"x")
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+    _stop_with_parent(stop)
     return stop
+
+
+PARENT_PID_ENV = "ARL_PARENT_PID"
+"""Set by ``arl run`` for its services: the pid of the launcher whose death must stop them."""
+
+
+def _stop_with_parent(stop: threading.Event) -> None:
+    """Under ``arl run``: ask Linux for SIGTERM when the launcher dies, however it dies (SIGKILL too)."""
+    parent = os.environ.get(PARENT_PID_ENV)
+    if not parent or not sys.platform.startswith("linux"):
+        return
+    pr_set_pdeathsig = 1
+    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGTERM), 0, 0, 0)
+    if os.getppid() != int(parent):  # it died before the request was in place
+        stop.set()
 
 
 def env_dims(cfg: ServiceRunConfig) -> tuple[int, int, int]:

@@ -51,7 +51,7 @@ def processes_of(port: int) -> list[str]:
             cmd = (Path("/proc") / pid / "cmdline").read_bytes().replace(b"\0", b" ").decode()
         except OSError:
             continue
-        if needle in cmd and "pytest" not in cmd:
+        if needle in cmd and int(pid) != os.getpid():  # (run dirs are under pytest's tmp: match no names)
             found.append(f"{pid}: {cmd}")
     return found
 
@@ -91,6 +91,8 @@ def check_complete_run(out: Path, proc: subprocess.CompletedProcess[str]) -> dic
             key = f"{m['iteration']}/{m['phase']}"
             counted[key] = counted.get(key, 0) + 1
     assert counted == expected  # exact, per phase: no episode lost, none counted twice
+    # Tickets: no episode runs past its phase's quota, so every episode received was counted.
+    assert summary["episodes"]["uncounted"] == 0 and summary["episodes"]["received"] == sum(expected.values())
     for role in ("protagonist", "adversary"):
         for name in ("agent.npz", "replay.npz", "learner.json"):
             assert (out / "checkpoints" / role / name).is_file()
@@ -114,6 +116,20 @@ def test_smoke_run_with_two_actors_completes_with_exact_counts(tmp_path: Path) -
     assert {"actor-0", "actor-1", "learner_protagonist", "learner_adversary"} <= joined
     assert "done." in proc.stdout
     print(f"smoke run: {time.monotonic() - t0:.1f} s")
+    check_tensorboard(tmp_path)
+
+
+def check_tensorboard(out: Path) -> None:
+    """The event files hold the evaluations and the progress, readable by TensorBoard's own reader."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    board = EventAccumulator(str(out / "tensorboard"))
+    board.Reload()
+    tags = set(board.Tags()["scalars"])
+    assert {"eval/success_rate", "eval/mean_return", "progress/transitions_per_s", "progress/updates_per_s"} <= tags
+    evals = [m for m in metrics(out) if m["kind"] == "eval"]
+    points = board.Scalars("eval/success_rate")
+    assert [p.value for p in points] == pytest.approx([m["success_rate"] for m in evals])
 
 
 def _utd_run(out: Path, actors: int) -> dict[str, dict[str, Any]]:
@@ -306,6 +322,37 @@ def test_ctrl_c_stops_every_process_and_arl_status_reads_a_running_run(tmp_path:
     assert (tmp_path / "checkpoints" / "protagonist" / "agent.npz").is_file()  # written at the clean stop
     state = json.loads((tmp_path / "coordinator_state.json").read_text())
     assert state["totals"]["counted"] > 0
+
+
+@pytest.mark.slow
+def test_services_stop_when_the_launcher_is_killed(tmp_path: Path) -> None:
+    """SIGKILL gives ``arl run`` no chance to stop anything: its services must notice on their own."""
+    args = [sys.executable, "-m", "common.cli", "run", str(SMOKE), "--out", str(tmp_path), "--quiet",
+            "--set", "arl.iterations=1000"]
+    launcher = subprocess.Popen(args, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 90
+        while not (tmp_path / "coordinator_state.json").is_file() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert (tmp_path / "coordinator_state.json").is_file(), "the run never started"
+        port = yaml.safe_load((tmp_path / "config.yaml").read_text())["service"]["router_port"]
+        assert len(processes_of(port)) >= 5  # router, coordinator, two learners, actors
+        launcher.kill()
+        launcher.wait(timeout=10)
+        left = processes_of(port)
+        deadline = time.monotonic() + 60
+        while left and time.monotonic() < deadline:
+            time.sleep(0.5)
+            left = processes_of(port)
+        assert left == []
+    finally:
+        if launcher.poll() is None:
+            launcher.kill()
+            launcher.wait(timeout=10)
+        for line in processes_of(port) if "port" in locals() else []:
+            os.kill(int(line.split(":")[0]), signal.SIGKILL)  # never leave orphans behind, even on failure
+    for log in (tmp_path / "logs").glob("*.log"):
+        assert "Traceback" not in log.read_text(), log
 
 
 @pytest.mark.slow
