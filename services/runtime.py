@@ -112,9 +112,9 @@ def _prod(shape: tuple[int, ...]) -> int:
     return n
 
 
-def write_json_atomic(path: Path, data: Any) -> None:
+def write_json_atomic(path: Path, data: Any, indent: int | None = 1) -> None:
     """Write JSON to ``path`` through a temporary file and a rename: readers never see half a file."""
-    atomic_write(path, lambda f: json.dump(data, f, indent=1), binary=False)
+    atomic_write(path, lambda f: json.dump(data, f, indent=indent), binary=False)
 
 
 class Every:

@@ -25,7 +25,8 @@ One loop (:func:`run`), ticking every ~20 ms; the Zenoh callbacks only decode-or
   ``eval.every_iterations`` and at the end, once the protagonist learner has handed over its final
   version of the phase; never training data.
 - **Files**: ``metrics.jsonl``, ``coordinator_state.json`` (the clock, counts and seq, written
-  atomically at every count so a restart resumes), ``evaluations.json``, figures, ``summary.json``.
+  atomically at every count so a restart resumes: small, compact), ``evaluations.json`` (at every
+  evaluation), figures, ``summary.json``.
 """
 
 from __future__ import annotations
@@ -97,7 +98,8 @@ def run(args: ServiceArgs) -> int:
         counts.update(saved["counts"])
         totals.update(saved["totals"])
         seq = int(saved["seq"]) + 1
-        evaluations = list(saved.get("evaluations", []))
+        if (run_dir / "evaluations.json").is_file():
+            evaluations = list(json.loads((run_dir / "evaluations.json").read_text()))
         issued.update(saved.get("tickets", {}).get("issued", {}))
         reported.update(saved.get("tickets", {}).get("reported", {}))
         say(f"resumed: iteration {clock.iteration}, phase {clock.phase}, {totals['counted']} episodes counted")
@@ -106,8 +108,8 @@ def run(args: ServiceArgs) -> int:
         write_json_atomic(state_path, {
             "clock": {"iteration": clock.iteration, "phase": clock.phase,
                       "episodes_in_phase": clock.episodes_in_phase},
-            "counts": dict(counts), "totals": totals, "seq": seq, "evaluations": evaluations,
-            "tickets": {"issued": issued, "reported": dict(reported)}})
+            "counts": dict(counts), "totals": totals, "seq": seq,
+            "tickets": {"issued": issued, "reported": dict(reported)}}, indent=None)
 
     drops = DropCounter()
     reports: queue.Queue[EpisodeReport] = queue.Queue()
@@ -385,6 +387,7 @@ def run(args: ServiceArgs) -> int:
                 ev = evaluate(eval_env, lambda obs, policy=policy: policy.act(obs, deterministic=True))
                 ev.update(iteration=job["iteration"], protagonist_version=held[0], time=time.time())
                 evaluations.append(ev)
+                write_json_atomic(run_dir / "evaluations.json", evaluations)  # here, not in the state: it grows
                 last_eval = ev
                 metric("eval", **{k: v for k, v in ev.items() if k not in ("per_start", "kind")})
                 say(f"eval after iteration {job['iteration']}: success {ev['success_rate']:.2f}, "
