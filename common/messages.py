@@ -53,8 +53,9 @@ given a new meaning) bumps it; a decoder accepts only :data:`SUPPORTED_SCHEMAS`.
 
 SUPPORTED_SCHEMAS: Final = frozenset({SCHEMA_VERSION})
 
-PHASES: Final = ("adversary", "protagonist", "done")
-"""The phase clock: which agent learns now; ``"done"`` once the last iteration has finished."""
+PHASES: Final = ("adversary", "protagonist", "evaluation", "done")
+"""The phase clock: which agent learns now; ``"evaluation"`` while the protagonist is evaluated (nobody
+learns); ``"done"`` once the last iteration has finished."""
 
 TRAINING_PHASES: Final = ("adversary", "protagonist")
 
@@ -81,7 +82,7 @@ DROP_REASONS: Final = (
 """Every reason :func:`decode` gives; services may count their own reasons (e.g. ``"stale"``) alongside."""
 
 Role: TypeAlias = Literal["adversary", "protagonist"]
-Phase: TypeAlias = Literal["adversary", "protagonist", "done"]
+Phase: TypeAlias = Literal["adversary", "protagonist", "evaluation", "done"]
 Net: TypeAlias = Literal["policy", "value"]
 Scalar: TypeAlias = bool | int | float | str
 StartRepr: TypeAlias = str | int | tuple[float, ...]
@@ -287,6 +288,13 @@ class PhaseAnnouncement:
     tickets: Mapping[str, int] | None
     """Actor id -> how many training episodes it may have started in this ``(iteration, phase)``, or
     ``None`` (free-running: start episodes until the phase changes)."""
+    eval_round: int
+    """The evaluation round in progress (phase ``"evaluation"``) or the last one; 0 before the first."""
+    eval_version: int
+    """The protagonist version that round evaluates."""
+    eval_starts: Mapping[str, tuple[int, ...]] | None
+    """Actor id -> indices into the env's ``eval_starts()`` that actor owes in round ``eval_round``;
+    ``None`` when no round is being run."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
@@ -624,6 +632,10 @@ def _decode_phase(o: dict[str, Any], expect: RunShape) -> PhaseAnnouncement:
     tickets = o["tickets"]
     if tickets is not None:
         tickets = {k: _int(v, "tickets[]") for k, v in _map(tickets, "tickets").items()}
+    eval_starts = o["eval_starts"]
+    if eval_starts is not None:
+        eval_starts = {k: _index_list(v, f"eval_starts[{k[:64]}]", expect.limits)
+                       for k, v in _map(eval_starts, "eval_starts").items()}
     msg = PhaseAnnouncement(
         run_id=o["run_id"],
         seq=_int(o["seq"], "seq"),
@@ -637,9 +649,22 @@ def _decode_phase(o: dict[str, Any], expect: RunShape) -> PhaseAnnouncement:
         value_version=_int(o["value_version"], "value_version"),
         credits=credits,
         tickets=tickets,
+        eval_round=_int(o["eval_round"], "eval_round"),
+        eval_version=_int(o["eval_version"], "eval_version"),
+        eval_starts=eval_starts,
     )
     _check_phase(msg)
     return msg
+
+
+def _index_list(v: Any, name: str, limits: Limits) -> tuple[int, ...]:
+    """An int64 array of at most ``max_batch`` indices >= 0, as a tuple."""
+    arr = _array(v, name, _INT, limits)
+    if arr.ndim != 1 or arr.shape[0] > limits.max_batch:
+        raise DecodeError("bad_shape", f"{name}: expected at most {limits.max_batch} indices, got shape {arr.shape}")
+    if arr.size and arr.min() < 0:
+        raise DecodeError("bad_value", f"{name}: negative index")
+    return tuple(int(x) for x in arr)
 
 
 def _decode_weights(o: dict[str, Any], expect: RunShape) -> Weights:
@@ -778,7 +803,7 @@ def _check_episode(m: EpisodeReport, lim: Limits) -> None:
 
 def _check_phase(m: PhaseAnnouncement) -> None:
     for name in ("seq", "iteration", "iterations", "quota", "counted",
-                 "adversary_version", "protagonist_version", "value_version"):
+                 "adversary_version", "protagonist_version", "value_version", "eval_round", "eval_version"):
         _check_range(getattr(m, name), name)
     _check_enum(m.phase, "phase", PHASES)
     if m.credits is not None:
@@ -789,6 +814,9 @@ def _check_phase(m: PhaseAnnouncement) -> None:
         for actor_id, count in m.tickets.items():
             _check_id(actor_id, "tickets key")
             _check_range(count, f"tickets[{actor_id}]")
+    if m.eval_starts is not None:
+        for actor_id in m.eval_starts:
+            _check_id(actor_id, "eval_starts key")
 
 
 def _check_scalar(v: Any, name: str, lim: Limits) -> None:
@@ -885,6 +913,9 @@ def _to_wire(msg: Message, lim: Limits) -> dict[str, Any]:
                 wire["credits"] = dict(m.credits)
             if m.tickets is not None:
                 wire["tickets"] = dict(m.tickets)
+            if m.eval_starts is not None:
+                wire["eval_starts"] = {k: _wire_array(np.asarray(v, dtype="<i8"), "int64")
+                                       for k, v in m.eval_starts.items()}
         case Status():
             wire["counters"] = dict(m.counters)
             wire["dropped"] = dict(m.dropped)
@@ -954,6 +985,15 @@ def _norm_phase(msg: PhaseAnnouncement, lim: Limits) -> PhaseAnnouncement:
     if msg.tickets is not None:
         _enc_len(msg.tickets, "tickets", lim)
         tickets = {_enc_str(k, "tickets key"): _enc_int(v, "tickets[]") for k, v in msg.tickets.items()}
+    eval_starts = None
+    if msg.eval_starts is not None:
+        _enc_len(msg.eval_starts, "eval_starts", lim)
+        eval_starts = {}
+        for k, v in msg.eval_starts.items():
+            indices = tuple(_enc_int(i, "eval_starts[][]") for i in v)
+            if len(indices) > lim.max_batch or any(i < 0 for i in indices):
+                raise DecodeError("bad_value", f"eval_starts[{k}]: at most {lim.max_batch} indices >= 0")
+            eval_starts[_enc_str(k, "eval_starts key")] = indices
     m = PhaseAnnouncement(
         run_id=_enc_id(msg.run_id, "run_id"),
         seq=_enc_int(msg.seq, "seq"),
@@ -967,6 +1007,9 @@ def _norm_phase(msg: PhaseAnnouncement, lim: Limits) -> PhaseAnnouncement:
         value_version=_enc_int(msg.value_version, "value_version"),
         credits=credits,
         tickets=tickets,
+        eval_round=_enc_int(msg.eval_round, "eval_round"),
+        eval_version=_enc_int(msg.eval_version, "eval_version"),
+        eval_starts=eval_starts,
     )
     _check_phase(m)
     return m

@@ -72,7 +72,8 @@ def phase(**changes: Any) -> PhaseAnnouncement:
     fields: dict[str, Any] = dict(
         run_id=RUN, seq=42, iteration=1, iterations=10, phase="adversary", quota=100, counted=17,
         adversary_version=4, protagonist_version=5, value_version=5, credits={"actor-0": 5000, "actor-1": 4800},
-        tickets={"actor-0": 3, "actor-1": 2},
+        tickets={"actor-0": 3, "actor-1": 2}, eval_round=2, eval_version=5,
+        eval_starts={"actor-0": (0, 2, 4), "actor-1": (1, 3), "actor-2": ()},
     )
     fields.update(changes)
     return PhaseAnnouncement(**fields)
@@ -155,7 +156,8 @@ def test_episode_round_trip_with_every_start_form() -> None:
 
 def test_phase_round_trip_with_and_without_credits_and_tickets() -> None:
     for msg in [phase(), phase(credits=None), phase(credits={}), phase(tickets=None), phase(tickets={}),
-                phase(credits=None, tickets=None), phase(phase="done", quota=0)]:
+                phase(credits=None, tickets=None), phase(phase="done", quota=0), phase(eval_starts=None),
+                phase(phase="evaluation", quota=0, tickets={}), phase(eval_starts={"a": tuple(range(300))})]:
         assert decode_as(encode(msg), SHAPE, PhaseAnnouncement) == msg
 
 
@@ -235,6 +237,11 @@ def test_numpy_scalars_are_accepted_when_encoding() -> None:
         (phase(tickets={"a*": 3}), "bad_value"),
         (phase(tickets={"a": -1}), "bad_value"),
         (phase(tickets={"a": 1.5}), "bad_type"),
+        (phase(eval_starts={"a": (1, -1)}), "bad_value"),
+        (phase(eval_starts={"a*": (1,)}), "bad_value"),
+        (phase(eval_starts={"a": (1.5,)}), "bad_type"),
+        (phase(eval_round=-1), "bad_value"),
+        (phase(phase="evaluate"), "bad_value"),
         (weights(tensors={"w": np.zeros(3)}), "bad_dtype"),
         (weights(tensors={"w": np.zeros(3, np.float16)}), "bad_dtype"),
         (weights(tensors={}), "bad_value"),
@@ -341,6 +348,14 @@ CASES: list[tuple[str, bytes, str]] = [
     ("role_unknown", with_field(TB, "role", "referee"), "bad_value"),
     ("role_bin", with_field(TB, "role", b"adversary"), "bad_type"),
     ("phase_done_in_batch", with_field(TB, "phase", "done"), "bad_value"),
+    ("phase_evaluation_in_batch", with_field(TB, "phase", "evaluation"), "bad_value"),
+    ("eval_starts_list", with_field(phase(), "eval_starts", {"a": [1, 2]}), "bad_type"),
+    ("eval_starts_2d", with_field(phase(), "eval_starts", {"a": arr(np.zeros((2, 2), np.int64))}),
+     "bad_shape"),
+    ("eval_starts_float", with_field(phase(), "eval_starts", {"a": arr(np.zeros(2, np.float32))}),
+     "bad_dtype"),
+    ("eval_starts_negative", with_field(phase(), "eval_starts", {"a": arr(np.array([3, -2], np.int64))}),
+     "bad_value"),
     ("actor_id_wildcard", with_field(TB, "actor_id", "**"), "bad_value"),
     ("actor_id_empty", with_field(TB, "actor_id", ""), "bad_value"),
     ("actor_id_space", with_field(TB, "actor_id", "a b"), "bad_value"),

@@ -117,6 +117,31 @@ def test_smoke_run_with_two_actors_completes_with_exact_counts(tmp_path: Path) -
     assert "done." in proc.stdout
     print(f"smoke run: {time.monotonic() - t0:.1f} s")
     check_tensorboard(tmp_path)
+    check_final_evaluation(tmp_path)
+
+
+def check_final_evaluation(out: Path) -> None:
+    """The actors' evaluation equals the reference evaluator's, on the protagonist's final checkpoint."""
+    from common.arl.evaluate import evaluate
+    from common.envs.factory import make_env
+    from common.sac.agent import SACAgent
+    from common.sac.numpy_policy import NumpyPolicy
+    from common.service_config import load_service_config
+
+    cfg = load_service_config(out / "config.yaml", [])
+    final = json.loads((out / "evaluations.json").read_text())[-1]
+    assert final["protagonist_version"] == learner_counters(out, "protagonist")["version"]
+    assert len(final["actors"]) == 2 and sum(final["actors"].values()) == final["starts"]  # both actors took part
+    env = make_env(cfg.env)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    agent = SACAgent(obs_dim, act_dim, cfg.protagonist, seed=cfg.seed)
+    agent.load_checkpoint(out / "checkpoints" / "protagonist" / "agent.npz")
+    policy = NumpyPolicy(agent.export_policy())
+    reference = evaluate(env, lambda obs: policy.act(obs, deterministic=True))
+    env.close()
+    assert [p["return"] for p in final["per_start"]] == pytest.approx([p["return"] for p in reference["per_start"]],
+                                                                     abs=1e-5)
+    assert final["success_rate"] == reference["success_rate"]
 
 
 def check_tensorboard(out: Path) -> None:

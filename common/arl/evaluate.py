@@ -26,8 +26,17 @@ def evaluate(env: gym.Env, policy: Policy) -> dict[str, Any]:
     per_start = []
     for start in eval_starts(env):
         result = run_episode(env, policy, start=start)
-        per_start.append({"start": _plain(start), "return": result.protagonist_return,
-                          "success": result.success, "steps": result.protagonist_steps})
+        per_start.append(start_result(start, result.protagonist_return, result.success, result.protagonist_steps))
+    return summarize(per_start)
+
+
+def start_result(start: Any, ret: float, success: bool, steps: int) -> dict[str, Any]:
+    """One evaluation episode's entry in ``per_start``."""
+    return {"start": _plain(start), "return": float(ret), "success": bool(success), "steps": int(steps)}
+
+
+def summarize(per_start: list[dict[str, Any]]) -> dict[str, Any]:
+    """An evaluation from its episodes, in ``eval_starts()`` order (see :func:`start_result`)."""
     returns = np.array([p["return"] for p in per_start], dtype=np.float64)
     successes = np.array([p["success"] for p in per_start], dtype=np.float64)
     return {"kind": "eval", "starts": len(per_start), "success_rate": float(successes.mean()),

@@ -1,7 +1,10 @@
 """The actor: runs ARL episodes with the latest policies and sends what it saw. Torch-free on purpose.
 
 One process, one Zenoh session, ``envs_per_actor`` env threads. An episode starts only on a ticket of
-the coordinator's (:meth:`Shared.take_ticket`), and belongs to the ``(iteration, phase)`` of its ticket.
+the coordinator's (:meth:`Shared.take_work`), and belongs to the ``(iteration, phase)`` of its ticket.
+In the phase ``"evaluation"`` the threads run the evaluation starts the coordinator gave this actor
+instead: the protagonist alone, deterministic, from ``eval_starts()[i]``, one report each, no
+transitions, no credit.
 Per episode (``common.arl.episode``): the adversary for ``H_A`` steps from ``mu_R``, then the
 protagonist for ``H_P`` steps. Before every step the acting thread (``before_step``):
 
@@ -30,6 +33,7 @@ import zenoh
 
 from common.arl.episode import ADVERSARY, PROTAGONIST, random_policy, run_episode
 from common.envs.factory import make_env
+from common.envs.starts import eval_starts
 from common.keys import RunKeys
 from common.messages import (
     DropCounter,
@@ -51,6 +55,11 @@ SERVICE = "actor"
 
 class StopEpisodeError(Exception):
     """Raised inside a step when the run is over or the process stops: the episode is abandoned."""
+
+
+class EvaluationStartedError(Exception):
+    """Raised inside a training step when the phase is ``"evaluation"`` (free-running, or a ticket
+    given up for this actor): the episode is abandoned, and the thread is free for the evaluation."""
 
 
 @dataclass
@@ -93,6 +102,9 @@ class Shared:
     next_episode: int = 0
     started: dict[tuple[int, str], int] = field(default_factory=dict)
     """Training episodes started in the current ``(iteration, phase)``: what tickets are compared with."""
+    eval_taken: set[tuple[int, int]] = field(default_factory=set)
+    """``(eval_round, start index)`` evaluation episodes this process has started."""
+    eval_episodes: int = 0
     ticket_waits: int = 0
     ticket_wait_s: float = 0.0
     waits: int = 0
@@ -108,8 +120,9 @@ class Shared:
                 self.phase = msg
                 self.lock.notify_all()
 
-    def take_ticket(self, stop: threading.Event) -> tuple[int, str] | None:
-        """Wait (lock held) for a ticket to start an episode; its ``(iteration, phase)``, or None at the end."""
+    def take_work(self, stop: threading.Event) -> tuple[int, str] | EvalJob | None:
+        """Wait (lock held) for an evaluation start or a ticket: the job, or the ``(iteration, phase)`` of
+        the training episode to start; None at the end."""
         t0 = time.monotonic()
         waited = False
         try:
@@ -117,6 +130,14 @@ class Shared:
                 p = self.phase
                 if p is None or p.phase == "done":
                     return None
+                if p.phase == "evaluation":
+                    for index in (p.eval_starts or {}).get(self.actor_id, ()):
+                        if (p.eval_round, index) not in self.eval_taken:
+                            self.eval_taken.add((p.eval_round, index))
+                            return EvalJob(p.eval_round, p.eval_version, p.iteration, index)
+                    waited = True
+                    self.lock.wait(0.1)
+                    continue
                 tag = (p.iteration, p.phase)
                 n = self.started.get(tag, 0)
                 if p.tickets is None or n < p.tickets.get(self.actor_id, 0):
@@ -138,6 +159,16 @@ class Shared:
         if p.credits is None:
             return True
         return self.steps < p.credits.get(self.actor_id, 0)
+
+
+@dataclass(frozen=True)
+class EvalJob:
+    """One evaluation start to run: ``eval_starts()[index]`` with protagonist ``version``."""
+
+    round: int
+    version: int
+    iteration: int
+    index: int
 
 
 class Batcher:
@@ -196,7 +227,8 @@ def run(args: ServiceArgs) -> int:
                 run_id=svc.run_id, service=SERVICE, process_id=actor_id, time=time.time(),
                 counters={"steps": shared.steps, "episodes": shared.episodes_reported,
                           "episodes_abandoned": shared.episodes_abandoned, "ticket_waits": shared.ticket_waits,
-                          "ticket_wait_s": shared.ticket_wait_s, "credit_waits": shared.waits,
+                          "ticket_wait_s": shared.ticket_wait_s, "eval_episodes": shared.eval_episodes,
+                          "credit_waits": shared.waits,
                           "credit_wait_s": shared.wait_s, "transitions_sent": shared.transitions_sent,
                           "batches_sent": shared.batches_sent,
                           "weight_swaps": sum(s.swaps for s in shared.slots.values()),
@@ -277,6 +309,8 @@ def run(args: ServiceArgs) -> int:
                     p = shared.phase
                     if stop.is_set() or p is None or p.phase == "done":
                         raise StopEpisodeError
+                    if p.phase == "evaluation":
+                        raise EvaluationStartedError
                     shared.steps += 1
                     tag = (p.iteration, p.phase)
                 shared.slots[role].refresh(cfg.seed)
@@ -309,16 +343,43 @@ def run(args: ServiceArgs) -> int:
                     send(b)
                 current["last_version"][role] = current["version"]
 
+            def evaluate_start(job: EvalJob, episode_id: int) -> None:
+                """One deterministic protagonist episode from an evaluation start, and its report."""
+                slot = shared.slots[PROTAGONIST]
+                deadline = time.monotonic() + 30.0
+                slot.refresh(cfg.seed)
+                while slot.version < job.version and not stop.is_set() and time.monotonic() < deadline:
+                    time.sleep(0.01)  # the version under evaluation is on its way (announced first)
+                    slot.refresh(cfg.seed)
+                policy = slot.policy
+                assert policy is not None
+                result = run_episode(env, lambda obs: policy.act(obs, deterministic=True),
+                                     start=eval_starts(env)[job.index])
+                report = EpisodeReport(
+                    run_id=svc.run_id, actor_id=actor_id, episode_id=episode_id, iteration=job.iteration,
+                    phase="evaluation", is_eval=True, start="eval", start_index=job.index,
+                    protagonist_return=result.protagonist_return, adversary_return=0.0, success=result.success,
+                    terminated=0 < result.protagonist_steps < env_horizon, adversary_steps=0,
+                    protagonist_steps=result.protagonist_steps, adversary_version=0,
+                    protagonist_version=slot.version, actor_steps=shared.steps)
+                with send_lock:
+                    episodes_pub.put(encode(report, shape.limits))
+                with shared.lock:
+                    shared.eval_episodes += 1
+
             protagonist = acting(PROTAGONIST)
             adversary = acting(ADVERSARY) if cfg.arl.adversary != "none" else None
             try:
                 while not stop.is_set():
                     with shared.lock:
-                        ticket = shared.take_ticket(stop)
+                        ticket = shared.take_work(stop)
                         if ticket is None:
                             break
                         episode_id = shared.next_episode
                         shared.next_episode += 1
+                    if isinstance(ticket, EvalJob):
+                        evaluate_start(ticket, episode_id)
+                        continue
                     current.clear()
                     current.update(episode=episode_id, episode_tag=ticket,
                                    last_version={PROTAGONIST: 0, ADVERSARY: 0})
@@ -330,6 +391,11 @@ def run(args: ServiceArgs) -> int:
                         with shared.lock:
                             shared.episodes_abandoned += 1
                         break
+                    except EvaluationStartedError:
+                        with shared.lock:
+                            shared.episodes_abandoned += 1
+                        flush_all()
+                        continue
                     flush_all()  # transitions go no later than the end of their episode
                     iteration, phase = current["episode_tag"]
                     with shared.lock:

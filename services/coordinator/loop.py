@@ -21,9 +21,11 @@ One loop (:func:`run`), ticking every ~20 ms; the Zenoh callbacks only decode-or
   published) and answers ``get`` on their keys, and on the phase key, for processes that join late.
 - **Membership** by liveliness tokens (a subscriber with history): joins and departures are logged and
   an actor that goes is removed from the credits.
-- **Evaluation** of the protagonist (deterministic, numpy, ``eval_starts()``) every
-  ``eval.every_iterations`` and at the end, once the protagonist learner has handed over its final
-  version of the phase; never training data.
+- **Evaluation** of the protagonist on the test distribution, run by the actors
+  (:mod:`services.coordinator.evaluation`): after every ``eval.every_iterations`` iterations and at the
+  end, the phase ``"evaluation"`` (nobody learns); once the protagonist learner has handed over its
+  version, the ``eval_starts()`` are shared among the live actors, which run them deterministically and
+  report them (never training data); then the clock's next phase is announced.
 - **Files**: ``metrics.jsonl``, ``coordinator_state.json`` (the clock, counts and seq, written
   atomically at every count so a restart resumes: small, compact), ``evaluations.json`` (at every
   evaluation), figures, ``summary.json``.
@@ -41,22 +43,24 @@ from typing import Any
 
 import zenoh
 
-from common.arl.evaluate import evaluate, write_figures
+from common.arl.evaluate import write_figures
 from common.arl.schedule import ADVERSARY, DONE, PROTAGONIST, PhaseClock
 from common.envs.factory import make_env
+from common.envs.starts import eval_starts
 from common.keys import RunKeys
 from common.messages import (
     DropCounter,
     EpisodeReport,
+    Phase,
     PhaseAnnouncement,
     Status,
     Weights,
     decode_or_drop,
     encode,
 )
-from common.sac.numpy_policy import NumpyPolicy
 from common.service_config import run_shape
 from common.zenoh_session import open_session
+from services.coordinator.evaluation import EVALUATION, EvalRound
 from services.runtime import Every, ServiceArgs, env_dims, log, stop_event, write_json_atomic
 
 SERVICE = "coordinator"
@@ -85,12 +89,15 @@ def run(args: ServiceArgs) -> int:
     clock = PhaseClock(arl.adversary_episodes, arl.protagonist_episodes, arl.iterations)
     counts: Counter[str] = Counter()  # "iteration/phase" -> episodes counted
     totals = {"received": 0, "counted": 0, "uncounted": 0, "duplicates": 0, "steps": 0,
-              "adversary_steps": 0}
+              "adversary_steps": 0, "eval_episodes": 0, "eval_ignored": 0}
     seq = 0
     evaluations: list[dict[str, Any]] = []
     # Tickets of the current (iteration, phase): issued to each actor, and its episodes counted.
     issued: dict[str, int] = {}
     reported: Counter[str] = Counter()
+    eval_env = make_env(cfg.env, render_mode="rgb_array")  # its starts, and the figures
+    eval_rounds = 0
+    active: EvalRound | None = None  # the evaluation round being run, if any
     if state_path.is_file():
         saved = json.loads(state_path.read_text())
         for name in ("iteration", "phase", "episodes_in_phase"):
@@ -102,6 +109,10 @@ def run(args: ServiceArgs) -> int:
             evaluations = list(json.loads((run_dir / "evaluations.json").read_text()))
         issued.update(saved.get("tickets", {}).get("issued", {}))
         reported.update(saved.get("tickets", {}).get("reported", {}))
+        eval_rounds = int(saved.get("eval", {}).get("rounds", 0))
+        was = saved.get("eval", {}).get("active")
+        if was is not None:  # a round cut short: run it again, from scratch
+            active = EvalRound(int(was["number"]), int(was["iteration"]), bool(was["final"]), eval_starts(eval_env))
         say(f"resumed: iteration {clock.iteration}, phase {clock.phase}, {totals['counted']} episodes counted")
 
     def persist() -> None:
@@ -109,7 +120,9 @@ def run(args: ServiceArgs) -> int:
             "clock": {"iteration": clock.iteration, "phase": clock.phase,
                       "episodes_in_phase": clock.episodes_in_phase},
             "counts": dict(counts), "totals": totals, "seq": seq,
-            "tickets": {"issued": issued, "reported": dict(reported)}}, indent=None)
+            "tickets": {"issued": issued, "reported": dict(reported)},
+            "eval": {"rounds": eval_rounds, "active": None if active is None else {
+                "number": active.number, "iteration": active.iteration, "final": active.final}}}, indent=None)
 
     drops = DropCounter()
     reports: queue.Queue[EpisodeReport] = queue.Queue()
@@ -130,7 +143,7 @@ def run(args: ServiceArgs) -> int:
 
     def issue_tickets() -> bool:
         """Hand out what the phase still needs to the live actors, fewest unfinished first; True if any."""
-        if svc.free_running or clock.done or not credits:
+        if svc.free_running or clock.done or not credits or active is not None:
             return False
         free = clock.quota - clock.episodes_in_phase - sum(outstanding(a) for a in credits)
         given = False
@@ -206,7 +219,7 @@ def run(args: ServiceArgs) -> int:
                           "staleness_mean": _counter(p, "staleness_mean") if clock.phase != ADVERSARY
                           else _counter(a, "staleness_mean")},
                 dropped=drops.snapshot(),
-                info={"pid": os.getpid(), "phase": clock.phase, "iterations": arl.iterations,
+                info={"pid": os.getpid(), "phase": EVALUATION if active else clock.phase, "iterations": arl.iterations,
                       "counts": dict(counts), "versions": versions(),
                       "members": {s: sorted(ids) for s, ids in list(live.items())},
                       "learners": {name: {"updates": _counter(st, "updates"), "ingested": _counter(st, "ingested"),
@@ -246,13 +259,22 @@ def run(args: ServiceArgs) -> int:
         def announce() -> None:
             nonlocal seq
             v = versions()
+            phase: Phase
+            if active is not None:
+                phase, iteration = "evaluation", active.iteration
+                quota, counted = len(active.starts), len(active.results)
+            else:
+                phase, quota, counted = clock.phase, clock.quota, clock.episodes_in_phase
+                iteration = min(clock.iteration, arl.iterations - 1) if clock.done else clock.iteration
             msg = PhaseAnnouncement(
-                run_id=svc.run_id, seq=seq, iteration=min(clock.iteration, arl.iterations - 1) if clock.done
-                else clock.iteration, iterations=arl.iterations, phase=clock.phase, quota=clock.quota,
-                counted=clock.episodes_in_phase, adversary_version=v["adversary"],
+                run_id=svc.run_id, seq=seq, iteration=iteration, iterations=arl.iterations, phase=phase,
+                quota=quota, counted=counted, adversary_version=v["adversary"],
                 protagonist_version=v["protagonist"], value_version=v["value"],
                 credits=None if svc.free_running else dict(credits),
-                tickets=None if svc.free_running else dict(issued))
+                tickets=None if svc.free_running else dict(issued),
+                eval_round=active.number if active else eval_rounds,
+                eval_version=(active.version or 0) if active else int(last_eval.get("protagonist_version") or 0),
+                eval_starts=active.announced() if active else None)
             data = encode(msg, shape.limits)
             announcement[keys.phase] = data
             phase_pub.put(data)
@@ -320,6 +342,16 @@ def run(args: ServiceArgs) -> int:
                     totals["duplicates"] += 1
                     continue
                 seen.add((r.actor_id, r.episode_id))
+                if r.is_eval:
+                    totals["eval_episodes"] += 1
+                    if active is not None and active.record(r):
+                        metric("eval_episode", actor_id=r.actor_id, episode_id=r.episode_id, round=active.number,
+                               start_index=r.start_index, protagonist_return=r.protagonist_return,
+                               success=r.success, protagonist_steps=r.protagonist_steps,
+                               protagonist_version=r.protagonist_version)
+                    else:
+                        totals["eval_ignored"] += 1
+                    continue
                 last_report_steps[r.actor_id] = max(last_report_steps.get(r.actor_id, 0), r.actor_steps)
                 totals["received"] += 1
                 totals["steps"] += r.adversary_steps + r.protagonist_steps
@@ -341,26 +373,27 @@ def run(args: ServiceArgs) -> int:
                     changed = True
                     issued.clear()  # tickets are per (iteration, phase)
                     reported.clear()
-                    issue_tickets()
                     ended = f"{r.iteration}/{r.phase}"
                     metric("phase", iteration=clock.iteration, phase=clock.phase, versions=versions(),
                            ended=ended, ended_episodes=counts[ended])
                     say(f"phase -> iteration {clock.iteration}, {clock.phase}; {ended} ended with "
                         f"{counts[ended]} episodes")
                     if clock.done or (clock.phase == ADVERSARY or arl.adversary_episodes == 0):
-                        schedule_eval()
+                        open_eval()
+                    issue_tickets()  # none while evaluating
                     announce()  # at once: actors tag their next steps with the new phase
                 persist()
 
-        pending_eval: list[dict[str, Any]] = []
+        opened = {"since": 0.0, "after_time": 0.0}
 
-        def schedule_eval() -> None:
+        def open_eval(force: bool = False) -> None:
+            """Open a round after every ``eval.every_iterations`` iterations, and at the end."""
+            nonlocal active, eval_rounds
             every = cfg.eval.every_iterations
-            if clock.done or (every and clock.iteration % every == 0):
-                pending_eval.append({"iteration": clock.iteration, "since": time.monotonic(),
-                                     "after_time": time.time(), "final": clock.done})
-
-        eval_env = make_env(cfg.env, render_mode="rgb_array")
+            if force or clock.done or (every and clock.iteration % every == 0):
+                eval_rounds += 1
+                active = EvalRound(eval_rounds, clock.iteration, clock.done, eval_starts(eval_env))
+                opened.update(since=time.monotonic(), after_time=time.time())
 
         def handed_over(since_wall: float) -> bool:
             """The protagonist learner owes nothing and the coordinator holds the version it reports."""
@@ -370,33 +403,41 @@ def run(args: ServiceArgs) -> int:
             return (st.time > since_wall and _counter(st, "backlog") < 1
                     and versions()["protagonist"] >= _counter(st, "version"))
 
-        def run_evals() -> None:
-            nonlocal last_eval
-            while pending_eval:
-                job = pending_eval[0]
-                waited = time.monotonic() - job["since"]
-                if job["final"]:
-                    ready = not any(live.get(n) for n in learners) or waited > EXIT_TIMEOUT_S
-                else:
-                    ready = handed_over(job["after_time"]) or waited > HANDOVER_TIMEOUT_S
-                if not ready or keys.weights(PROTAGONIST) not in weights:
+        def run_eval() -> None:
+            """Fix the round's version once handed over, keep its starts shared out, close it when complete."""
+            nonlocal active, last_eval
+            if active is None:
+                return
+            changed = False
+            if active.version is None:
+                waited = time.monotonic() - opened["since"]
+                if not (handed_over(opened["after_time"]) or waited > HANDOVER_TIMEOUT_S):
                     return
-                pending_eval.pop(0)
-                held = weights[keys.weights(PROTAGONIST)]
-                policy = NumpyPolicy(held[2].tensors)
-                ev = evaluate(eval_env, lambda obs, policy=policy: policy.act(obs, deterministic=True))
-                ev.update(iteration=job["iteration"], protagonist_version=held[0], time=time.time())
+                if keys.weights(PROTAGONIST) not in weights:
+                    return
+                active.version = weights[keys.weights(PROTAGONIST)][0]
+                changed = True
+            changed |= active.assign(sorted(credits))
+            if active.complete:
+                ev = active.summary()
+                ev["time"] = time.time()
                 evaluations.append(ev)
                 write_json_atomic(run_dir / "evaluations.json", evaluations)  # here, not in the state: it grows
                 last_eval = ev
                 metric("eval", **{k: v for k, v in ev.items() if k not in ("per_start", "kind")})
-                say(f"eval after iteration {job['iteration']}: success {ev['success_rate']:.2f}, "
-                    f"return {ev['mean_return']:+.3f} (protagonist v{held[0]})")
+                say(f"eval after iteration {ev['iteration']}: success {ev['success_rate']:.2f}, "
+                    f"return {ev['mean_return']:+.3f} (protagonist v{ev['protagonist_version']}, "
+                    f"by {len(ev['actors'])} actors)")
+                active = None
                 persist()
+                issue_tickets()
+                changed = True
+            if changed:
+                announce()
 
         say(f"ready: {arl.iterations} iterations of {arl.adversary_episodes} + {arl.protagonist_episodes} episodes")
-        if clock.done and not evaluations:
-            schedule_eval()
+        if clock.done and not evaluations and active is None:
+            open_eval(force=True)
         announce()
         every_announce = Every(svc.status_every_s)
         every_progress = Every(1.0)
@@ -409,25 +450,25 @@ def run(args: ServiceArgs) -> int:
                 handle_reports()  # announces a phase change at once
                 if grant() | issue_tickets() or every_announce():
                     announce()
-                run_evals()
+                run_eval()
                 if every_progress():
-                    metric("progress", iteration=clock.iteration, phase=clock.phase,
+                    metric("progress", iteration=clock.iteration, phase=EVALUATION if active else clock.phase,
                            episodes_in_phase=clock.episodes_in_phase, transitions_per_s=transitions_per_s(),
                            updates_per_s=updates_per_s(), actors=len(live.get("actor", ())),
                            versions=versions(), learners={n: dict(s.counters) for n, s in list(learner_status.items())})
                 if every_flush():
                     metrics.flush()
-                if clock.done:
+                if clock.done and active is None:
                     done_since = done_since or time.monotonic()
                     others = [s for s, ids in list(live.items()) if ids and s != SERVICE]
-                    if not pending_eval and not others:
+                    if not others:
                         break
                     if time.monotonic() - done_since > EXIT_TIMEOUT_S + 5:
                         say(f"still there after the run ended: {others}; exiting anyway")
                         exit_code = 1
                         break
                 time.sleep(TICK_S)
-            if clock.done:
+            if clock.done and active is None:
                 finish(run_dir, cfg, evaluations, totals, counts, eval_env, say)
             persist()
             announce()
