@@ -131,7 +131,8 @@ def main() -> None:
             def phase(seq: int) -> bytes:
                 return encode(PhaseAnnouncement(run_id=RUN, seq=seq, iteration=0, iterations=1,
                                                 phase="protagonist", quota=10**9, counted=0, adversary_version=1,
-                                                protagonist_version=1, value_version=0, credits=None, tickets=None))
+                                                protagonist_version=1, value_version=0, credits=None, tickets=None,
+                                                eval_round=0, eval_version=0, eval_starts=None))
 
             held[keys.phase] = phase(0)
             held[keys.weights("protagonist")] = weights("protagonist", 1)
@@ -180,7 +181,8 @@ def main() -> None:
                   f"median {np.median(lat):.1f} ms, max {lat.max():.1f} ms over {len(lat)} versions")
             session.put(keys.phase, encode(PhaseAnnouncement(
                 run_id=RUN, seq=1, iteration=0, iterations=1, phase="done", quota=0, counted=0,
-                adversary_version=1, protagonist_version=21, value_version=0, credits=None, tickets=None)),
+                adversary_version=1, protagonist_version=21, value_version=0, credits=None, tickets=None,
+                eval_round=0, eval_version=0, eval_starts=None)),
                 congestion_control=block)
         finally:
             for proc in procs:
