@@ -74,7 +74,7 @@ def transitions_sent(out: Path) -> int:
     return total
 
 
-def check_complete_run(out: Path, proc: subprocess.CompletedProcess[str]) -> dict[str, Any]:
+def check_complete_run(out: Path, proc: subprocess.CompletedProcess[str], tickets: bool = True) -> dict[str, Any]:
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     cfg = yaml.safe_load((out / "config.yaml").read_text())
     arl = cfg["arl"]
@@ -91,8 +91,8 @@ def check_complete_run(out: Path, proc: subprocess.CompletedProcess[str]) -> dic
             key = f"{m['iteration']}/{m['phase']}"
             counted[key] = counted.get(key, 0) + 1
     assert counted == expected  # exact, per phase: no episode lost, none counted twice
-    # Tickets: no episode runs past its phase's quota, so every episode received was counted.
-    assert summary["episodes"]["uncounted"] == 0 and summary["episodes"]["received"] == sum(expected.values())
+    if tickets:  # no episode runs past its phase's quota, so every episode received was counted
+        assert summary["episodes"]["uncounted"] == 0 and summary["episodes"]["received"] == sum(expected.values())
     for role in ("protagonist", "adversary"):
         for name in ("agent.npz", "replay.npz", "learner.json"):
             assert (out / "checkpoints" / role / name).is_file()
@@ -155,6 +155,17 @@ def check_tensorboard(out: Path) -> None:
     evals = [m for m in metrics(out) if m["kind"] == "eval"]
     points = board.Scalars("eval/success_rate")
     assert [p.value for p in points] == pytest.approx([m["success_rate"] for m in evals])
+
+
+@pytest.mark.slow
+def test_a_free_running_run_completes_with_exact_counts(tmp_path: Path) -> None:
+    """No credits and no tickets: actors run ahead, episodes past a quota are received but not counted."""
+    # No updates (learning_starts past the run): free-running actors flood the learners, which would owe
+    # one update for each of their transitions.
+    proc = arl_run(tmp_path, "service.max_lag_steps=0", "protagonist.learning_starts=10000000",
+                   "adversary.learning_starts=10000000")
+    summary = check_complete_run(tmp_path, proc, tickets=False)
+    assert summary["episodes"]["received"] == summary["episodes"]["counted"] + summary["episodes"]["uncounted"]
 
 
 def _utd_run(out: Path, actors: int) -> dict[str, dict[str, Any]]:
