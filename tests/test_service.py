@@ -361,6 +361,42 @@ def test_ctrl_c_stops_every_process_and_arl_status_reads_a_running_run(tmp_path:
 
 
 @pytest.mark.slow
+def test_a_router_restart_mid_run_leaves_exact_counts(tmp_path: Path) -> None:
+    """Every session drops and reconnects (every liveliness token flaps): the run goes on, counts exact."""
+    args = [sys.executable, "-m", "common.cli", "run", str(SMOKE), "--out", str(tmp_path), "--quiet",
+            "--set", "arl.iterations=4", "--set", "arl.adversary_episodes=12", "--set", "arl.protagonist_episodes=12",
+            "--set", "service.max_lag_steps=32"]
+    launcher = subprocess.Popen(args, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    router = None
+    try:
+        deadline = time.monotonic() + 90
+        state = tmp_path / "coordinator_state.json"
+        while time.monotonic() < deadline and not (
+                state.is_file() and json.loads(state.read_text())["totals"]["counted"] >= 10):
+            time.sleep(0.1)
+        port = yaml.safe_load((tmp_path / "config.yaml").read_text())["service"]["router_port"]
+        old = [int(line.split(":")[0]) for line in processes_of(port) if "services.router" in line]
+        assert len(old) == 1
+        os.kill(old[0], signal.SIGKILL)
+        time.sleep(1.0)
+        router = subprocess.Popen([sys.executable, "-m", "services.router", "--listen", f"tcp/127.0.0.1:{port}"],
+                                  cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        out, _ = launcher.communicate(timeout=RUN_TIMEOUT_S)
+    finally:
+        if launcher.poll() is None:
+            launcher.send_signal(signal.SIGINT)
+            launcher.wait(timeout=30)
+        if router is not None:
+            router.terminate()
+            router.wait(timeout=30)
+    summary = check_complete_run(tmp_path, subprocess.CompletedProcess(args, launcher.returncode, out, ""),
+                                 tickets=False)  # a ticket given up during the flap may be run twice
+    left = [m for m in metrics(tmp_path) if m["kind"] == "membership" and m["event"] == "leave"]
+    assert {m["process_id"] for m in left} >= {"actor-0", "actor-1"}  # the flap happened
+    assert summary["episodes"]["duplicates"] == 0
+
+
+@pytest.mark.slow
 def test_services_stop_when_the_launcher_is_killed(tmp_path: Path) -> None:
     """SIGKILL gives ``arl run`` no chance to stop anything: its services must notice on their own."""
     args = [sys.executable, "-m", "common.cli", "run", str(SMOKE), "--out", str(tmp_path), "--quiet",

@@ -134,6 +134,7 @@ def run(args: ServiceArgs) -> int:
     credits: dict[str, int] = {}  # live, admitted actors
     credits_dead = 0  # credit granted to actors that are gone
     written_off = 0  # credit of gone actors that they never used
+    gone: dict[str, tuple[int, int]] = {}  # actors that left: (credit granted, of it written off)
     last_report_steps: dict[str, int] = {}
     seen: set[tuple[str, int]] = set()
     last_eval: dict[str, Any] = evaluations[-1] if evaluations else {}
@@ -315,7 +316,15 @@ def run(args: ServiceArgs) -> int:
                     continue
                 if kind == zenoh.SampleKind.PUT:
                     live.setdefault(service, set()).add(process_id)
-                    if service == "actor" and process_id not in credits:
+                    if service == "actor" and process_id in gone:
+                        # Back after a liveliness flap (its session reconnected; seen when a starved
+                        # machine let a lease run out): the same process, whose step count went on. Undo
+                        # the write-off, or its credit would restart below its steps and stall it for good.
+                        granted, unused = gone.pop(process_id)
+                        credits[process_id] = granted
+                        credits_dead -= granted
+                        written_off -= unused
+                    elif service == "actor" and process_id not in credits:
                         credits[process_id] = 0
                     say(f"joined: {service} {process_id}")
                     metric("membership", event="join", service=service, process_id=process_id)
@@ -323,8 +332,10 @@ def run(args: ServiceArgs) -> int:
                     live.get(service, set()).discard(process_id)
                     if service == "actor" and process_id in credits:
                         granted = credits.pop(process_id)
+                        unused = max(0, granted - last_report_steps.get(process_id, 0))
+                        gone[process_id] = (granted, unused)
                         credits_dead += granted
-                        written_off += max(0, granted - last_report_steps.get(process_id, 0))
+                        written_off += unused
                     say(f"left: {service} {process_id}")
                     metric("membership", event="leave", service=service, process_id=process_id)
                     if service in learners and not live.get(service):
