@@ -15,6 +15,7 @@ def atomic_write(path: str | Path, write: Callable[[IO[Any]], None], binary: boo
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.fchmod(fd, 0o644)  # not mkstemp's 0600: results are read by other users (copied out of volumes)
         with os.fdopen(fd, "wb" if binary else "w") as f:
             write(f)
             f.flush()

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+import yaml
 
 from common.keys import RunKeys
 from common.service_config import load_service_config
@@ -249,6 +250,8 @@ def check_run_dir(run_dir: Path, expected: dict[str, int]) -> dict[str, Any]:
             assert (run_dir / "checkpoints" / role / name).is_file(), (role, name)
     for name in ("evaluations.json", "coordinator_state.json", "heatmap.png", "evaluation.md"):
         assert (run_dir / name).is_file(), name
+    # The coordinator saved the resolved config beside the results (no arl run to do it here).
+    assert yaml.safe_load((run_dir / "config.yaml").read_text())["arl"]["iterations"] == len(expected) // 2
     return summary
 
 

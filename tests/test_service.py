@@ -74,7 +74,8 @@ def transitions_sent(out: Path) -> int:
     return total
 
 
-def check_complete_run(out: Path, proc: subprocess.CompletedProcess[str], tickets: bool = True) -> dict[str, Any]:
+def check_complete_run(out: Path, proc: subprocess.CompletedProcess[str], tickets: bool = True,
+                       lossless: bool = True) -> dict[str, Any]:
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     cfg = yaml.safe_load((out / "config.yaml").read_text())
     arl = cfg["arl"]
@@ -96,7 +97,8 @@ def check_complete_run(out: Path, proc: subprocess.CompletedProcess[str], ticket
     for role in ("protagonist", "adversary"):
         for name in ("agent.npz", "replay.npz", "learner.json"):
             assert (out / "checkpoints" / role / name).is_file()
-        assert learner_counters(out, role)["seq_gaps"] == 0
+        if lossless:
+            assert learner_counters(out, role)["seq_gaps"] == 0
     for name in ("evaluations.json", "heatmap.png", "evaluation.md", "coordinator_state.json"):
         assert (out / name).is_file(), name
     evals = [m for m in metrics(out) if m["kind"] == "eval"]
@@ -390,7 +392,8 @@ def test_a_router_restart_mid_run_leaves_exact_counts(tmp_path: Path) -> None:
             router.terminate()
             router.wait(timeout=30)
     summary = check_complete_run(tmp_path, subprocess.CompletedProcess(args, launcher.returncode, out, ""),
-                                 tickets=False)  # a ticket given up during the flap may be run twice
+                                 tickets=False,  # a ticket given up during the flap may be run twice
+                                 lossless=False)  # batches put while no router was there are lost (seq gaps)
     left = [m for m in metrics(tmp_path) if m["kind"] == "membership" and m["event"] == "leave"]
     assert {m["process_id"] for m in left} >= {"actor-0", "actor-1"}  # the flap happened
     assert summary["episodes"]["duplicates"] == 0
@@ -479,3 +482,23 @@ def test_service_config_rejects_unknown_keys_and_lists_every_error(tmp_path: Pat
     del data["service"]
     path.write_text(yaml.safe_dump(data))
     assert load_service_config(path).service == ServiceConfig()  # no section: the defaults
+
+
+def test_the_default_process_id_seen_from_outside_is_the_process_own_and_holds_its_start_time() -> None:
+    """The healthcheck derives a service's id from its pid; a restarted container (same host, same pid)
+    must still get a new id, or its episode ids (from 0 again) would be dropped as duplicates."""
+    from services.runtime import default_process_id
+
+    code = ("import os, sys, time; from services.runtime import default_process_id; "
+            "print(default_process_id('actor', os.getpid()), flush=True); sys.stdin.read()")
+    child = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=_env(), stdin=subprocess.PIPE,
+                             stdout=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout is not None
+        own = child.stdout.readline().strip()
+        seen = default_process_id("actor", child.pid)
+    finally:
+        child.communicate("", timeout=30)
+    assert own == seen
+    host = os.uname().nodename.split(".")[0]
+    assert own.startswith(f"actor-{host}-{child.pid}-") and own.rsplit("-", 1)[1].isdigit()

@@ -41,10 +41,13 @@ import time
 from collections import Counter
 from typing import Any
 
+import yaml
 import zenoh
 
 from common.arl.evaluate import write_figures
 from common.arl.schedule import ADVERSARY, DONE, PROTAGONIST, PhaseClock
+from common.atomic import atomic_write
+from common.config import to_dict
 from common.envs.factory import make_env
 from common.envs.starts import eval_starts
 from common.keys import RunKeys
@@ -82,6 +85,10 @@ def run(args: ServiceArgs) -> int:
     run_dir = args.run_dir
     run_dir.mkdir(parents=True, exist_ok=True)
     state_path = run_dir / "coordinator_state.json"
+    if not (run_dir / "config.yaml").is_file():  # arl run writes it; a coordinator started alone does here
+        resolved = to_dict(cfg)
+        resolved["service"]["zenoh"]["connect"] = list(args.connect or svc.zenoh.connect)
+        atomic_write(run_dir / "config.yaml", lambda f: yaml.safe_dump(resolved, f, sort_keys=False), binary=False)
     learners = ["learner_protagonist"] + (["learner_adversary"] if cfg.arl.adversary == "sac" else [])
 
     # --- the clock and counts, resumed if this run was started before ---------------------------------
@@ -107,8 +114,10 @@ def run(args: ServiceArgs) -> int:
         seq = int(saved["seq"]) + 1
         if (run_dir / "evaluations.json").is_file():
             evaluations = list(json.loads((run_dir / "evaluations.json").read_text()))
-        issued.update(saved.get("tickets", {}).get("issued", {}))
+        # Tickets out when it stopped are void: their episodes may never come (arl run restarts every
+        # process, under the same ids); one that does come is counted if the phase still needs it.
         reported.update(saved.get("tickets", {}).get("reported", {}))
+        issued.update(reported)
         eval_rounds = int(saved.get("eval", {}).get("rounds", 0))
         was = saved.get("eval", {}).get("active")
         if was is not None:  # a round cut short: run it again, from scratch
@@ -285,9 +294,19 @@ def run(args: ServiceArgs) -> int:
             return all(live.get(name) for name in learners) and all(name in learner_status for name in learners)
 
         def grant() -> bool:
-            """Share new allowance among the live actors: total credit <= what the learners finished + lag."""
+            """Share new allowance among the actors that hold tickets: total credit <= what the learners
+            finished + lag. An actor without an unfinished ticket takes no training step, so the credit it
+            has not used goes back to the pool (else it could hold what the actor with the last ticket of
+            a phase needs: seen, a run that stalled for good)."""
             if svc.free_running or not credits or not learners_ready():
                 return False
+            changed = False
+            for actor in credits:
+                steps = last_report_steps.get(actor, 0)
+                if outstanding(actor) == 0 and credits[actor] > steps:
+                    credits[actor] = steps  # idle: what it took is all reported (a credit may go down)
+                    changed = True
+            holders = [a for a in credits if outstanding(a) > 0]
             done_steps = 0.0
             for name in learners:
                 st = learner_status[name]
@@ -295,10 +314,12 @@ def run(args: ServiceArgs) -> int:
             if "learner_adversary" not in learners:  # a random adversary's steps are not sent anywhere
                 done_steps += totals["adversary_steps"]
             pool = int(done_steps) + svc.max_lag_steps + written_off - credits_dead - sum(credits.values())
-            share = pool // len(credits)
-            if share < max(1, svc.max_lag_steps // (8 * len(credits))):
-                return False
-            for actor in credits:
+            if not holders:
+                return changed
+            share = pool // len(holders)
+            if share < max(1, svc.max_lag_steps // (8 * len(holders))):
+                return changed
+            for actor in holders:
                 credits[actor] += share
             return True
 
@@ -353,6 +374,7 @@ def run(args: ServiceArgs) -> int:
                     totals["duplicates"] += 1
                     continue
                 seen.add((r.actor_id, r.episode_id))
+                last_report_steps[r.actor_id] = max(last_report_steps.get(r.actor_id, 0), r.actor_steps)
                 if r.is_eval:
                     totals["eval_episodes"] += 1
                     if active is not None and active.record(r):
@@ -363,7 +385,6 @@ def run(args: ServiceArgs) -> int:
                     else:
                         totals["eval_ignored"] += 1
                     continue
-                last_report_steps[r.actor_id] = max(last_report_steps.get(r.actor_id, 0), r.actor_steps)
                 totals["received"] += 1
                 totals["steps"] += r.adversary_steps + r.protagonist_steps
                 totals["adversary_steps"] += r.adversary_steps
