@@ -70,14 +70,13 @@ def check_service(pid: int, service: str, argv: list[str], timeout_s: float) -> 
     from common.keys import RunKeys
     from common.messages import RunShape, Status, decode_as
     from common.zenoh_session import open_session
-    from services.runtime import parser
+    from services.runtime import default_process_id, parser
 
     args, _ = parser(service, "").parse_known_args(argv)
     from common.service_config import load_service_config
 
     cfg = load_service_config(args.config, args.set)
-    # The default id exactly as services.runtime.service_args makes it, with the service's pid.
-    process_id = (args.id or f"{service}-{os.uname().nodename.split('.')[0]}-{pid}")[:64]
+    process_id = args.id or default_process_id(service, pid)  # as the service made it
     keys = RunKeys(cfg.service.run_id)
     zc = cfg.service.zenoh_client(args.connect)
     zc.connect_timeout_ms = int(timeout_s * 1000)

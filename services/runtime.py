@@ -6,6 +6,7 @@ Each ``services/<name>/__main__.py`` parses :func:`service_args` and calls its `
 from __future__ import annotations
 
 import argparse
+import contextlib
 import ctypes
 import json
 import os
@@ -50,8 +51,19 @@ def parser(service: str, description: str) -> argparse.ArgumentParser:
 def service_args(service: str, args: argparse.Namespace) -> ServiceArgs:
     cfg = load_service_config(args.config, args.set)
     run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / cfg.service.run_id
-    pid = args.id or f"{service}-{os.uname().nodename.split('.')[0]}-{os.getpid()}"
-    return ServiceArgs(cfg, run_dir, args.connect, pid[:64])
+    return ServiceArgs(cfg, run_dir, args.connect, args.id or default_process_id(service, os.getpid()))
+
+
+def default_process_id(service: str, pid: int) -> str:
+    """``<service>-<host>-<pid>-<start>``: the start time (clock ticks since boot, from ``/proc``) keeps it
+    unique when a container restarts with the same host name and pid, whose episode ids start again at
+    0 (the coordinator de-duplicates episodes by process id and episode id). The healthcheck derives
+    the same id from the service's pid."""
+    start = ""
+    with contextlib.suppress(OSError, IndexError, ValueError):
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        start = "-" + stat[stat.rindex(")") + 2:].split()[19]  # field 22, after the command name
+    return f"{service}-{os.uname().nodename.split('.')[0]}-{pid}{start}"[:64]
 
 
 def stop_event() -> threading.Event:
