@@ -57,7 +57,10 @@ CMD ["python", "-m", "services.actor", "--help"]
 FROM base AS learner
 ARG TORCH_INDEX_URL=
 COPY --from=requirements /src/learner.txt /tmp/requirements/learner.txt
-RUN pip install ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} -r /tmp/requirements/learner.txt
+# torch alone from TORCH_INDEX_URL (a CPU wheel index serves torch, not the rest), then the rest.
+RUN grep -E '^torch([^a-z]|$)' /tmp/requirements/learner.txt > /tmp/requirements/torch.txt \
+    && pip install ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} -r /tmp/requirements/torch.txt \
+    && pip install -r /tmp/requirements/learner.txt
 # common/, services/, configs/ and pyproject.toml: .dockerignore lets nothing else into the context.
 COPY . /app/
 RUN python -m compileall -q /app/common /app/services \
