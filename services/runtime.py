@@ -77,6 +77,12 @@ def stop_event() -> threading.Event:
     def relay() -> None:
         os.read(read_fd, 1)
         stop.set()
+        # A watchdog: a service that has not exited this long after the signal (a Zenoh session whose
+        # close hung, seen once for a router after its launcher was SIGKILLed) exits hard, so no orphan
+        # survives. arl run gives services STOP_TIMEOUT_S (15 s) before its own SIGKILL anyway.
+        time.sleep(STOP_WATCHDOG_S)
+        print(f"did not stop within {STOP_WATCHDOG_S:.0f} s of the signal; exiting", file=sys.stderr, flush=True)
+        os._exit(128 + int(signal.SIGTERM))
 
     threading.Thread(target=relay, name="stop-signal", daemon=True).start()
 
@@ -88,6 +94,9 @@ def stop_event() -> threading.Event:
     _stop_with_parent(stop)
     return stop
 
+
+STOP_WATCHDOG_S = 30.0
+"""Longest a service takes to stop after SIGINT/SIGTERM before it exits hard."""
 
 PARENT_PID_ENV = "ARL_PARENT_PID"
 """Set by ``arl run`` for its services: the pid of the launcher whose death must stop them."""
