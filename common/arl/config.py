@@ -23,6 +23,11 @@ class ARLConfig:
         ``K_P``, episodes per iteration in which only the protagonist learns (the adversary collects).
     iterations:
         ``N``, the number of (adversary phase, protagonist phase) iterations.
+    adversary_action_repeat:
+        *Extension* (the paper: 1). The adversary holds each action for this many env steps, so
+        ``H_A`` steps are ``ceil(H_A / repeat)`` decisions; each decision is one transition of its
+        learner, from the state it decided in to the state after the held steps. Applies to the random
+        adversary too (``RA`` with the same repeat is the control). See ``docs/algorithm.md``.
     """
 
     adversary: Literal["sac", "random", "none"] = "sac"
@@ -30,6 +35,7 @@ class ARLConfig:
     adversary_episodes: int = 10
     protagonist_episodes: int = 10
     iterations: int = 50
+    adversary_action_repeat: int = 1
 
     def validate(self) -> list[str]:
         errors = []
@@ -49,6 +55,8 @@ class ARLConfig:
                           "(its episodes would only delay the protagonist)")
         if self.protagonist_episodes < 1:
             errors.append(f"protagonist_episodes: must be at least 1, got {self.protagonist_episodes}")
+        if self.adversary_action_repeat < 1:
+            errors.append(f"adversary_action_repeat: must be at least 1, got {self.adversary_action_repeat}")
         if self.iterations < 1:
             errors.append(f"iterations: must be at least 1, got {self.iterations}")
         return errors

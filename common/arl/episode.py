@@ -64,6 +64,9 @@ class EpisodeResult:
     protagonist_return: float
     success: bool
     ended_by_adversary: bool
+    handover: np.ndarray | None = None
+    """The state the protagonist started from (where the adversary left it, or the reset state without an
+    adversary); where the adversary's step ended the task, the state it ended in."""
 
 
 def adversary_terminal_reward(task_reward: float, success: bool, steps_left: int) -> float:
@@ -103,12 +106,18 @@ def run_episode(
     sink: Sink | None = None,
     start: Any = TRAIN,
     seed: int | None = None,
+    adversary_repeat: int = 1,
 ) -> EpisodeResult:
     """Run one ARL episode and hand every transition to ``sink(role, ...)`` as it happens.
 
     With ``adversary_horizon == 0`` (plain SAC, and evaluation) the protagonist acts from the start.
     ``value`` gives the adversary's reward ``-V_P(s')`` at collection time (0 when not given).
+    ``adversary_repeat`` holds each adversary action for that many env steps (an extension, see
+    ``docs/algorithm.md``); the adversary's transition then spans them, from the state it decided in to
+    the state after the last of them.
     """
+    if adversary_repeat < 1:
+        raise ValueError(f"adversary_repeat must be at least 1, got {adversary_repeat}")
     space = env.action_space
     assert isinstance(space, gym.spaces.Box)
     to_env = action_mapper(space)
@@ -121,29 +130,38 @@ def run_episode(
     obs, _ = env.reset(seed=seed, options={"start": start})
     adv_return = 0.0
     adv_steps = 0
-    for t in range(adversary_horizon):
+    while adv_steps < adversary_horizon:
         assert adversary is not None
+        decisions_left = -(-(adversary_horizon - adv_steps) // adversary_repeat)  # this one included
+        decision_obs = obs
         action = np.asarray(adversary(obs), dtype=np.float32)
-        next_obs, reward, terminated, truncated, info = env.step(to_env(action))
-        adv_steps += 1
-        last = t == adversary_horizon - 1
+        env_action = to_env(action)
+        for _ in range(adversary_repeat):  # the action is held for up to adversary_repeat env steps
+            next_obs, reward, terminated, truncated, info = env.step(env_action)
+            adv_steps += 1
+            last = adv_steps == adversary_horizon
+            if terminated or last:
+                break
+            if truncated:
+                raise RuntimeError("the env truncated during the adversary's steps; its horizon is too short")
+            obs = next_obs
         if terminated:
-            stored = adversary_terminal_reward(float(reward), bool(info.get("success", False)),
-                                               adversary_horizon - t)
+            stored = adversary_terminal_reward(float(reward), bool(info.get("success", False)), decisions_left)
             adv_return += stored
         else:
             stored = 0.0  # -V_P(s') is added by the learner when it samples
             adv_return -= float(value(next_obs)) if value is not None else 0.0
         if sink is not None:
-            sink(ADVERSARY, obs, action, stored, next_obs, bool(terminated), bool(last and not terminated))
+            sink(ADVERSARY, decision_obs, action, stored, next_obs, bool(terminated), bool(last and not terminated))
         obs = next_obs
         if terminated:
-            return EpisodeResult(start, adv_steps, 0, adv_return, 0.0, False, True)
+            return EpisodeResult(start, adv_steps, 0, adv_return, 0.0, False, True, np.array(obs, copy=True))
         if truncated and not last:
             raise RuntimeError("the env truncated during the adversary's steps; its horizon is too short")
 
     if adversary_horizon > 0:
         obs, _ = env.reset(options={"start": CURRENT})
+    handover = np.array(obs, copy=True)
     ret = 0.0
     steps = 0
     success = False
@@ -159,4 +177,4 @@ def run_episode(
         obs = next_obs
         if terminated or truncated:
             break
-    return EpisodeResult(start, adv_steps, steps, adv_return, ret, success, False)
+    return EpisodeResult(start, adv_steps, steps, adv_return, ret, success, False, handover)

@@ -24,6 +24,7 @@ import yaml
 
 from common.arl.episode import ADVERSARY, PROTAGONIST, EpisodeResult, Policy, random_policy, run_episode
 from common.arl.evaluate import evaluate, write_figures
+from common.arl.instruments import adversary_optimum, cell_graph, handover_counts, nearest_cell
 from common.arl.learner import RoleLearner
 from common.arl.relabel import relabel_adversary
 from common.arl.run_config import EvalConfig, RunConfig, load_run_config
@@ -114,6 +115,38 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
     def adversary_updates() -> int:
         return learners[ADVERSARY].updates if ADVERSARY in learners else 0
 
+    graph = cell_graph(env)
+    goal_reward = float(getattr(cfg.env, "kwargs", {}).get("goal_reward", 1.0))
+    handovers: list[Any] = []  # hand-over states since the last evaluation
+
+    def instruments(ev: dict[str, Any]) -> dict[str, Any]:
+        """V_P and V_A at the evaluation starts; on a cell graph the adversary's optimum and hand-overs."""
+        starts = np.array([p["start"] for p in ev["per_start"]], dtype=np.float32).reshape(len(ev["per_start"]), -1)
+        out: dict[str, Any] = {"value_protagonist": _rounded(protagonist.agent.value(starts))}
+        for role, learner in learners.items():
+            out[f"{role}/alpha"] = float(learner.agent.log_alpha.exp())
+            if "entropy" in learner.last_losses:
+                out[f"{role}/entropy"] = learner.last_losses["entropy"]
+        if ADVERSARY in learners:
+            out["value_adversary"] = _rounded(learners[ADVERSARY].agent.value(starts))
+        if graph is not None:
+            out["handover_counts"] = handover_counts(graph, handovers)
+            steps = [graph.path_steps[nearest_cell(graph, np.asarray(h))] for h in handovers if h is not None]
+            out["handover_path_steps_mean"] = float(np.mean(steps)) if steps else None
+            out["handover_path_steps_max"] = int(np.max(steps)) if steps else None
+            if arl.adversary_horizon > 0:
+                v = protagonist.agent.value(graph.centres)
+                opt = adversary_optimum(graph, v, arl.adversary_horizon, cfg.adversary.gamma, goal_reward)
+                out.update({"optimum_value": opt.value, "optimum_end_cell": list(opt.end_cell),
+                            "optimum_end_path_steps": opt.end_path_steps,
+                            "worst_reachable_value": opt.worst_reachable_value,
+                            "worst_reachable_cell": list(opt.worst_reachable_cell)})
+                hv = [float(protagonist.agent.value(np.asarray(h, dtype=np.float32)[None])[0])
+                      for h in handovers if h is not None]
+                out["handover_value_mean"] = float(np.mean(hv)) if hv else None
+        handovers.clear()
+        return out
+
     metrics_path = run_dir / "metrics.jsonl"
     evaluations: list[dict[str, Any]] = []
     started = time.perf_counter()
@@ -124,7 +157,7 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
             iteration, phase = clock.iteration, clock.phase
             result: EpisodeResult = run_episode(
                 env, protagonist_act, adversary, arl.adversary_horizon, value, sink,
-                seed=int(rng.integers(2**31)))
+                seed=int(rng.integers(2**31)), adversary_repeat=arl.adversary_action_repeat)
             episode += 1
             env_steps += result.adversary_steps + result.protagonist_steps
             record = {"kind": "episode", "episode": episode, "iteration": iteration, "phase": phase,
@@ -132,11 +165,13 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
                       "protagonist_return": result.protagonist_return, "success": result.success,
                       "adversary_steps": result.adversary_steps, "protagonist_steps": result.protagonist_steps,
                       "ended_by_adversary": result.ended_by_adversary,
+                      "handover": None if result.handover is None else [round(float(x), 4) for x in result.handover],
                       "time_s": time.perf_counter() - started}
             for role, learner in learners.items():
                 record[f"updates_{role}"] = learner.updates
                 record.update({f"{role}/{k}": v for k, v in learner.last_losses.items()})
             metrics.write(json.dumps(record) + "\n")
+            handovers.append(record["handover"])
             iteration_ended = clock.record(iteration, phase) and (clock.done or clock.iteration != iteration)
             if not iteration_ended:
                 continue
@@ -144,6 +179,7 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
             if clock.done or (every and clock.iteration % every == 0):
                 ev = evaluate(eval_env, lambda o: protagonist.agent.act(o, deterministic=True))
                 ev.update(iteration=clock.iteration, episode=episode, time_s=time.perf_counter() - started)
+                ev["instruments"] = instruments(ev)
                 evaluations.append(ev)
                 metrics.write(json.dumps({"kind": "eval", **{k: v for k, v in ev.items() if k != "per_start"}})
                               + "\n")
@@ -168,3 +204,7 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
         print(f"done: {episode} episodes, {env_steps} env steps in {wall:.1f} s; final success rate from "
               f"{len(final['per_start'])} test starts {final['success_rate']:.2f}; results in {run_dir}")
     return TrainResult(summary, protagonist.agent, learners[ADVERSARY].agent if ADVERSARY in learners else None)
+
+
+def _rounded(values: np.ndarray) -> list[float]:
+    return [round(float(v), 4) for v in np.asarray(values).ravel()]

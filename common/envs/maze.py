@@ -106,6 +106,51 @@ DEFAULT_LAYOUT: Final[tuple[str, ...]] = (
     "###############",
 )
 
+# A maze of another character: four open 6 x 6 rooms joined in a chain by one-cell doors (top left ->
+# top right -> bottom right -> bottom left), goal and reset cell in the top-left room. 147 free cells;
+# the bottom-left room is 32 unit moves from the goal, all through the other three rooms.
+ROOMS_LAYOUT: Final[tuple[str, ...]] = (
+    "###############",
+    "#G.....#......#",
+    "#......#......#",
+    "#......#......#",
+    "#...S.........#",
+    "#......#......#",
+    "#......#......#",
+    "###########.###",
+    "#......#......#",
+    "#......#......#",
+    "#.............#",
+    "#......#......#",
+    "#......#......#",
+    "#......#......#",
+    "###############",
+)
+
+# Kept aside: never used to choose a method or a setting, only to report on (docs/results.md). A
+# serpentine of two-cell-wide corridors, 133 free cells, the far end 48 unit moves from the goal.
+SERPENTINE_LAYOUT: Final[tuple[str, ...]] = (
+    "###############",
+    "#G.S..........#",
+    "#.............#",
+    "##########....#",
+    "#.............#",
+    "#.............#",
+    "#....##########",
+    "#.............#",
+    "#.............#",
+    "##########....#",
+    "#.............#",
+    "#.............#",
+    "#....##########",
+    "#.............#",
+    "###############",
+)
+
+LAYOUTS: Final[dict[str, tuple[str, ...]]] = {
+    "corridor": DEFAULT_LAYOUT, "rooms": ROOMS_LAYOUT, "serpentine": SERPENTINE_LAYOUT}
+"""Named layouts: ``layout: rooms`` in a config picks one (``corridor`` is the default)."""
+
 _ROUNDING: Final = 1e-9  # cells: how much of the clearance rounding may eat (see ContinuousMaze)
 _STEPS4: Final = ((0, 1), (1, 0), (0, -1), (-1, 0))
 _STEPS8: Final = tuple((dr, dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if dr or dc)
@@ -124,7 +169,8 @@ _NO_VALUE_RGB: Final = (200, 200, 200)
 class MazeConfig:
     """Keyword arguments of :class:`ContinuousMaze` (see the module docstring for their meaning).
 
-    ``layout``: rows of the maze, as a list of strings or one multi-line string (lines are stripped).
+    ``layout``: rows of the maze, as a list of strings or one multi-line string (lines are stripped), or
+    the name of one of :data:`LAYOUTS` (``corridor``, the default; ``rooms``; ``serpentine``).
     ``reset_cell``: ``[row, col]`` of the reset cell, instead of (or overriding) the ``S`` in the layout.
     ``goal_reward``: reward of the step that reaches the goal.
     ``step_penalty``, ``move_penalty``: a non-goal step gives ``-(step_penalty + move_penalty * |a|)``.
@@ -214,7 +260,9 @@ class MazeLayout:
 
 def _analyse(layout: Sequence[str] | str, reset_cell: Sequence[int] | None) -> tuple[MazeLayout | None, list[str]]:
     """The layout and no errors, or None and every problem found (each line naming its key)."""
-    if isinstance(layout, str):
+    if isinstance(layout, str) and layout.strip() in LAYOUTS:
+        rows = list(LAYOUTS[layout.strip()])
+    elif isinstance(layout, str):
         rows = [line.strip() for line in layout.strip().splitlines()]
     else:
         rows = list(layout)

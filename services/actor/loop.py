@@ -386,7 +386,8 @@ def run(args: ServiceArgs) -> int:
                     env.returns = {PROTAGONIST: 0.0, ADVERSARY: 0.0}
                     try:
                         result = run_episode(env, protagonist, adversary, cfg.arl.adversary_horizon, None, sink,
-                                             seed=int(rng.integers(2**31)))
+                                             seed=int(rng.integers(2**31)),
+                                             adversary_repeat=cfg.arl.adversary_action_repeat)
                     except StopEpisodeError:
                         with shared.lock:
                             shared.episodes_abandoned += 1
