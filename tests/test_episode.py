@@ -10,6 +10,7 @@ from common.arl.episode import (
     ADVERSARY,
     PROTAGONIST,
     adversary_terminal_reward,
+    explore,
     random_policy,
     run_episode,
     to_env_action,
@@ -133,3 +134,63 @@ def test_relabelling_puts_minus_v_p_on_ordinary_steps_and_keeps_terminal_rewards
     out = relabel_adversary(batch, lambda x: x.sum(dim=1))  # V_P(s') = x + y
     torch.testing.assert_close(out.rewards, torch.tensor([-3.0, -4.0, -11.0]))
     torch.testing.assert_close(out.next_obs, next_obs)
+
+
+def test_a_held_adversary_action_spans_its_env_steps_in_one_transition():
+    env = _maze(horizon=10)
+    sink = Recorder()
+    calls = []
+
+    def adversary(obs):
+        calls.append(np.array(obs))
+        return np.array([0.2, 0.0], dtype=np.float32)  # right, 0.2 cell a step
+
+    result = run_episode(env, _const([0.0, 0.0]), adversary, adversary_horizon=5, value=lambda o: float(o[0]),
+                         sink=sink, seed=3, adversary_repeat=2)
+    adv = [r for r in sink.rows if r[0] == ADVERSARY]
+    assert len(calls) == 3 and len(adv) == 3  # ceil(5 / 2) decisions, one transition each
+    assert result.adversary_steps == 5  # every env step of H_A is taken
+    # each transition goes from the state decided in to the state after the held steps
+    assert adv[0][4][0] == pytest.approx(adv[0][1][0] + 0.4, abs=1e-5)
+    assert adv[2][4][0] == pytest.approx(adv[2][1][0] + 0.2, abs=1e-5)  # the last decision has 1 step left
+    np.testing.assert_array_equal(adv[1][1], adv[0][4])
+    assert [r[6] for r in adv] == [False, False, True] and not any(r[5] for r in adv)
+    assert result.adversary_return == pytest.approx(-sum(float(r[4][0]) for r in adv))
+    np.testing.assert_array_equal(result.handover, adv[-1][4])
+    assert result.protagonist_steps == 10
+
+
+def test_a_held_adversary_action_that_reaches_the_goal_pays_per_decision_left():
+    env = _maze(horizon=10)
+    sink = Recorder()
+    result = run_episode(env, _const([0.0, 0.0]), _const([-1.0, 0.0]), adversary_horizon=9, sink=sink, seed=0,
+                         adversary_repeat=4)
+    adv = [r for r in sink.rows if r[0] == ADVERSARY]
+    # two cells to the goal at one cell a step: the first decision's second step ends the task, with
+    # ceil(9 / 4) = 3 decisions left (this one included), each worth the success reward +1 to the protagonist
+    assert len(adv) == 1 and adv[0][5] and not adv[0][6]
+    assert adv[0][3] == pytest.approx(adversary_terminal_reward(1.0, True, 3)) == -3.0
+    assert result.ended_by_adversary and result.adversary_steps == 2 and result.protagonist_steps == 0
+
+
+def test_adversary_repeat_must_be_positive():
+    with pytest.raises(ValueError, match="adversary_repeat"):
+        run_episode(_maze(), _const([0.0, 0.0]), _const([0.0, 0.0]), adversary_horizon=2, adversary_repeat=0)
+
+
+def test_explore_replaces_a_fraction_of_decisions_by_uniform_ones_and_still_calls_the_policy():
+    calls = []
+
+    def policy(obs):
+        calls.append(1)
+        return np.array([0.5, 0.5], dtype=np.float32)
+
+    rng = np.random.default_rng(0)
+    act = explore(policy, 2, 0.25, rng)
+    actions = np.array([act(np.zeros(2)) for _ in range(4000)])
+    random = ~np.all(actions == 0.5, axis=1)
+    assert len(calls) == 4000  # the policy's own side effects (flow control) happen on every decision
+    assert 0.22 < random.mean() < 0.28
+    assert actions[random].min() >= -1.0 and actions[random].max() <= 1.0
+    assert abs(actions[random].mean()) < 0.05  # uniform over [-1, 1]
+    assert explore(policy, 2, 0.0, rng) is policy

@@ -28,6 +28,10 @@ class ARLConfig:
         ``H_A`` steps are ``ceil(H_A / repeat)`` decisions; each decision is one transition of its
         learner, from the state it decided in to the state after the held steps. Applies to the random
         adversary too (``RA`` with the same repeat is the control). See ``docs/algorithm.md``.
+    adversary_epsilon:
+        *Extension* (the paper: 0). The probability that a decision of the learning adversary is
+        uniformly random instead of its policy's, in every phase: exploration that does not decay with
+        the adversary's entropy. See ``docs/algorithm.md``.
     """
 
     adversary: Literal["sac", "random", "none"] = "sac"
@@ -36,6 +40,7 @@ class ARLConfig:
     protagonist_episodes: int = 10
     iterations: int = 50
     adversary_action_repeat: int = 1
+    adversary_epsilon: float = 0.0
 
     def validate(self) -> list[str]:
         errors = []
@@ -57,6 +62,11 @@ class ARLConfig:
             errors.append(f"protagonist_episodes: must be at least 1, got {self.protagonist_episodes}")
         if self.adversary_action_repeat < 1:
             errors.append(f"adversary_action_repeat: must be at least 1, got {self.adversary_action_repeat}")
+        if not 0.0 <= self.adversary_epsilon <= 1.0:
+            errors.append(f"adversary_epsilon: must be in [0, 1], got {self.adversary_epsilon}")
+        if self.adversary_epsilon > 0 and self.adversary != "sac":
+            errors.append(f"adversary_epsilon: only a learning adversary ('sac') has a policy to explore "
+                          f"around, got adversary '{self.adversary}'")
         if self.iterations < 1:
             errors.append(f"iterations: must be at least 1, got {self.iterations}")
         return errors

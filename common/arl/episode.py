@@ -97,6 +97,22 @@ def random_policy(act_dim: int, rng: np.random.Generator) -> Policy:
     return lambda _obs: rng.uniform(-1.0, 1.0, size=act_dim).astype(np.float32)
 
 
+def explore(policy: Policy, act_dim: int, epsilon: float, rng: np.random.Generator) -> Policy:
+    """``policy``, except that with probability ``epsilon`` a decision is uniform over ``[-1, 1]^act_dim``
+    (the adversary's ``adversary_epsilon``, an extension: see ``docs/algorithm.md``). ``policy`` is called
+    every time, so what it does besides choosing (flow control, weight swaps) still happens."""
+    if epsilon <= 0.0:
+        return policy
+
+    def act(obs: np.ndarray) -> np.ndarray:
+        action = policy(obs)
+        if rng.random() < epsilon:
+            return rng.uniform(-1.0, 1.0, size=act_dim).astype(np.float32)
+        return action
+
+    return act
+
+
 def run_episode(
     env: gym.Env,
     protagonist: Policy,

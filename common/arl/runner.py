@@ -22,7 +22,15 @@ from typing import Any
 import numpy as np
 import yaml
 
-from common.arl.episode import ADVERSARY, PROTAGONIST, EpisodeResult, Policy, random_policy, run_episode
+from common.arl.episode import (
+    ADVERSARY,
+    PROTAGONIST,
+    EpisodeResult,
+    Policy,
+    explore,
+    random_policy,
+    run_episode,
+)
 from common.arl.evaluate import evaluate, write_figures
 from common.arl.instruments import adversary_optimum, cell_graph, handover_counts, nearest_cell
 from common.arl.learner import RoleLearner
@@ -105,7 +113,7 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
 
         def adversary_act(obs: np.ndarray) -> np.ndarray:
             return adversary_agent.act(obs, deterministic=False)
-        adversary = adversary_act
+        adversary = explore(adversary_act, act_dim, arl.adversary_epsilon, rng)
     elif arl.adversary == "random":
         adversary = random_policy(act_dim, rng)
 
@@ -124,7 +132,7 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
         starts = np.array([p["start"] for p in ev["per_start"]], dtype=np.float32).reshape(len(ev["per_start"]), -1)
         out: dict[str, Any] = {"value_protagonist": _rounded(protagonist.agent.value(starts))}
         for role, learner in learners.items():
-            out[f"{role}/alpha"] = float(learner.agent.log_alpha.exp())
+            out[f"{role}/alpha"] = float(learner.agent.log_alpha.detach().exp())
             if "entropy" in learner.last_losses:
                 out[f"{role}/entropy"] = learner.last_losses["entropy"]
         if ADVERSARY in learners:

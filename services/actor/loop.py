@@ -31,7 +31,7 @@ import gymnasium as gym
 import numpy as np
 import zenoh
 
-from common.arl.episode import ADVERSARY, PROTAGONIST, random_policy, run_episode
+from common.arl.episode import ADVERSARY, PROTAGONIST, explore, random_policy, run_episode
 from common.envs.factory import make_env
 from common.envs.starts import eval_starts
 from common.keys import RunKeys
@@ -369,6 +369,8 @@ def run(args: ServiceArgs) -> int:
 
             protagonist = acting(PROTAGONIST)
             adversary = acting(ADVERSARY) if cfg.arl.adversary != "none" else None
+            if adversary is not None:
+                adversary = explore(adversary, act_dim, cfg.arl.adversary_epsilon, rng)
             try:
                 while not stop.is_set():
                     with shared.lock:
