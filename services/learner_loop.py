@@ -89,6 +89,9 @@ def run(args: ServiceArgs, role: str) -> int:
     staleness: list[int] = []
     last_seq: dict[str, int] = {}
     publish_lock = threading.Lock()
+    # Read by status(), which answers queries from the moment its queryable is declared (before the loop).
+    rates = {"updates": 0.0, "ingest": 0.0}
+    agent_losses: dict[str, float] = {}
 
     with open_session(svc.zenoh_client(args.connect)) as session:
         def on_transitions(sample: zenoh.Sample) -> None:
@@ -162,9 +165,7 @@ def run(args: ServiceArgs, role: str) -> int:
         publish()
         say(f"ready: obs_dim {obs_dim}, act_dim {act_dim}, updates_per_step {sac.updates_per_step}")
 
-        rates = {"updates": 0.0, "ingest": 0.0}
         update_rate, ingest_rate = Rate(), Rate()
-        agent_losses: dict[str, float] = {}
         every_status = Every(svc.status_every_s)
         every_republish = Every(REPUBLISH_S)
         since_publish = 0

@@ -318,6 +318,39 @@ def test_malformed_messages_are_dropped_counted_and_crash_nothing(tmp_path: Path
     assert codes == {name: 0 for name in procs}
 
 
+def test_a_learner_answers_a_status_query_that_comes_before_its_loop_has_begun(tmp_path: Path,
+                                                                               router_port: int) -> None:
+    """Its status queryable is up before its late-join query for the phase; held unanswered here, that
+    query keeps the learner there (for its 1 s timeout) while a status query asks: it must be answered."""
+    import threading
+
+    cfg = yaml.safe_load(SMOKE.read_text())
+    cfg["service"].update(run_id="early")
+    cfg_path = tmp_path / "config.yaml"
+    cfg_path.write_text(yaml.safe_dump(cfg))
+    keys = RunKeys("early")
+    held: list[zenoh.Query] = []
+    asked = threading.Event()
+
+    def on_phase_query(query: zenoh.Query) -> None:  # no reply yet: the query stays open while it is held
+        held.append(query)
+        asked.set()
+
+    with open_session(loopback_client_config(router_port)) as session:
+        session.declare_queryable(keys.phase, on_phase_query)
+        proc = _start("services.learner_protagonist", cfg_path, router_port, tmp_path, "early")
+        try:
+            assert asked.wait(90), "the learner never asked for the phase"
+            statuses = query_status(session, keys, "learner_protagonist", timeout_s=0.5)
+            held.clear()
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            code = proc.wait(timeout=30)
+    assert [st.process_id for st in statuses] == ["early"]
+    assert statuses[0].counters["updates_per_s"] == 0.0 and statuses[0].counters["updates"] == 0
+    assert code == 0
+
+
 def test_the_actor_does_not_import_torch() -> None:
     code = ("import sys; import services.actor.loop, services.actor.__main__; "
             "print('torch' in sys.modules)")
