@@ -133,3 +133,18 @@ def test_relabelling_puts_minus_v_p_on_ordinary_steps_and_keeps_terminal_rewards
     out = relabel_adversary(batch, lambda x: x.sum(dim=1))  # V_P(s') = x + y
     torch.testing.assert_close(out.rewards, torch.tensor([-3.0, -4.0, -11.0]))
     torch.testing.assert_close(out.next_obs, next_obs)
+
+
+def test_the_result_carries_what_the_env_said_even_when_the_goal_is_reached_on_the_last_step():
+    env = _maze(horizon=5)
+    # from 4 cells right of the goal at 0.8 cells a step: in the goal's cell on step 5, the horizon's last
+    result = run_episode(env, _const([-0.8, 0.0]), start=(5.5, 1.5))
+    assert result.protagonist_steps == 5 and result.success
+    assert result.terminated is True and result.truncated is False
+    result = run_episode(env, _const([0.0, 0.0]), start=(5.5, 1.5))  # stands still: the time limit ends it
+    assert result.protagonist_steps == 5 and result.terminated is False and result.truncated is True
+    result = run_episode(env, _const([-1.0, 0.0]), seed=0)  # reached before the last step
+    assert result.protagonist_steps == 2 and result.terminated is True and result.truncated is False
+    result = run_episode(env, _const([0.0, 0.0]), _const([-1.0, 0.0]), adversary_horizon=4, seed=0)
+    assert result.ended_by_adversary and result.terminated is True and result.truncated is False
+    env.close()

@@ -67,6 +67,12 @@ class EpisodeResult:
     handover: np.ndarray | None = None
     """The state the protagonist started from (where the adversary left it, or the reset state without an
     adversary); where the adversary's step ended the task, the state it ended in."""
+    terminated: bool = False
+    """The env reported a terminal state on the episode's last step (the adversary's or the protagonist's),
+    whichever step that was: reaching the goal on the very last step of the horizon is terminal too."""
+    truncated: bool = False
+    """The episode was cut by the time limit on its last step: the env said ``truncated``, or the
+    protagonist's horizon ran out without a terminal state."""
 
 
 def adversary_terminal_reward(task_reward: float, success: bool, steps_left: int) -> float:
@@ -155,7 +161,8 @@ def run_episode(
             sink(ADVERSARY, decision_obs, action, stored, next_obs, bool(terminated), bool(last and not terminated))
         obs = next_obs
         if terminated:
-            return EpisodeResult(start, adv_steps, 0, adv_return, 0.0, False, True, np.array(obs, copy=True))
+            return EpisodeResult(start, adv_steps, 0, adv_return, 0.0, False, True, np.array(obs, copy=True),
+                                 terminated=True, truncated=False)
         if truncated and not last:
             raise RuntimeError("the env truncated during the adversary's steps; its horizon is too short")
 
@@ -165,10 +172,13 @@ def run_episode(
     ret = 0.0
     steps = 0
     success = False
+    ended_terminal = ended_by_time = False
     for _ in range(H_P):
         action = np.asarray(protagonist(obs), dtype=np.float32)
         next_obs, reward, terminated, truncated, info = env.step(to_env(action))
         steps += 1
+        ended_terminal = bool(terminated)
+        ended_by_time = bool(truncated) or (steps == H_P and not terminated)
         truncated = bool(truncated) or steps == H_P
         ret += float(reward)
         success = success or bool(info.get("success", False))
@@ -177,4 +187,5 @@ def run_episode(
         obs = next_obs
         if terminated or truncated:
             break
-    return EpisodeResult(start, adv_steps, steps, adv_return, ret, success, False, handover)
+    return EpisodeResult(start, adv_steps, steps, adv_return, ret, success, False, handover,
+                         terminated=ended_terminal, truncated=ended_by_time)

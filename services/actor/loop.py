@@ -201,7 +201,7 @@ def run(args: ServiceArgs) -> int:
     say = log(SERVICE, actor_id)
     stop = stop_event()
     keys = RunKeys(svc.run_id)
-    obs_dim, act_dim, env_horizon = env_dims(cfg)
+    obs_dim, act_dim, _ = env_dims(cfg)
     shape = run_shape(cfg, obs_dim, act_dim)
     shared = Shared(actor_id)
     learning_adversary = cfg.arl.adversary == "sac"
@@ -359,7 +359,7 @@ def run(args: ServiceArgs) -> int:
                     run_id=svc.run_id, actor_id=actor_id, episode_id=episode_id, iteration=job.iteration,
                     phase="evaluation", is_eval=True, start="eval", start_index=job.index,
                     protagonist_return=result.protagonist_return, adversary_return=0.0, success=result.success,
-                    terminated=0 < result.protagonist_steps < env_horizon, adversary_steps=0,
+                    terminated=result.terminated, adversary_steps=0,
                     protagonist_steps=result.protagonist_steps, adversary_version=0,
                     protagonist_version=slot.version, actor_steps=shared.steps)
                 with send_lock:
@@ -401,12 +401,11 @@ def run(args: ServiceArgs) -> int:
                     iteration, phase = current["episode_tag"]
                     with shared.lock:
                         total_steps = shared.steps
-                    terminated = result.ended_by_adversary or 0 < result.protagonist_steps < env_horizon
                     report = EpisodeReport(
                         run_id=svc.run_id, actor_id=actor_id, episode_id=episode_id, iteration=iteration,
                         phase=phase, is_eval=False, start="train", start_index=-1,
                         protagonist_return=result.protagonist_return, adversary_return=env.returns[ADVERSARY],
-                        success=result.success, terminated=terminated,
+                        success=result.success, terminated=result.terminated,
                         adversary_steps=result.adversary_steps, protagonist_steps=result.protagonist_steps,
                         adversary_version=current["last_version"][ADVERSARY],
                         protagonist_version=current["last_version"][PROTAGONIST],
