@@ -148,3 +148,25 @@ def test_the_result_carries_what_the_env_said_even_when_the_goal_is_reached_on_t
     result = run_episode(env, _const([0.0, 0.0]), _const([-1.0, 0.0]), adversary_horizon=4, seed=0)
     assert result.ended_by_adversary and result.terminated is True and result.truncated is False
     env.close()
+
+
+def test_relabelling_evaluates_v_p_on_the_value_nets_device_and_returns_on_the_batchs():
+    """The adversary learner samples on the CPU while ``V_P`` may sit on a GPU (``device: cuda``). No GPU
+    here: the ``meta`` device (shapes, no numbers) stands for it, and shows the batch is moved there."""
+    import torch
+
+    from common.arl.relabel import relabel_adversary
+    from common.sac.networks import ValueNet
+    from common.sac.replay import Batch
+
+    net = ValueNet(2, [8], torch.Generator().manual_seed(0)).to("meta")
+    seen: list[torch.device] = []
+    net.register_forward_pre_hook(lambda _module, args: seen.append(args[0].device))
+    # a meta tensor holds no numbers: V_P's output of the right shape, 2.0 everywhere, on the CPU stands in
+    net.register_forward_hook(lambda _module, _args, out: torch.full(out.shape, 2.0))
+    batch = Batch(obs=torch.zeros(3, 2), actions=torch.zeros(3, 2), rewards=torch.tensor([0.0, -4.0, 0.0]),
+                  next_obs=torch.ones(3, 2), terminated=torch.tensor([0.0, 1.0, 0.0]), truncated=torch.zeros(3))
+    out = relabel_adversary(batch, net)
+    assert seen == [torch.device("meta")]
+    assert all(t.device == torch.device("cpu") for t in out)
+    torch.testing.assert_close(out.rewards, torch.tensor([-2.0, -4.0, -2.0]))

@@ -8,14 +8,24 @@ step ended the task) keep the fixed reward they were stored with
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import torch
 from torch import nn
 
 from common.sac.replay import Batch
 
 
-def relabel_adversary(batch: Batch, value_net: nn.Module) -> Batch:
-    """``batch`` with the reward of every non-terminal transition replaced by ``-value_net(next_obs)``."""
+def relabel_adversary(batch: Batch, value_net: Callable[[torch.Tensor], torch.Tensor]) -> Batch:
+    """``batch`` with the reward of every non-terminal transition replaced by ``-value_net(next_obs)``.
+
+    ``V_P`` is evaluated on the device of ``value_net``'s parameters (a replay buffer samples on the CPU,
+    the net may be on a GPU); the batch comes back on its own device. A ``value_net`` without parameters
+    (a plain function) gets ``next_obs`` where it is.
+    """
+    params = value_net.parameters() if isinstance(value_net, nn.Module) else iter(())
+    first = next(params, None)
+    device = first.device if first is not None else batch.next_obs.device
     with torch.no_grad():
-        values = value_net(batch.next_obs).reshape(-1)
+        values = value_net(batch.next_obs.to(device)).reshape(-1).to(batch.rewards.device)
     return batch._replace(rewards=torch.where(batch.terminated > 0.5, batch.rewards, -values))
