@@ -325,6 +325,18 @@ def test_the_validation_command_passes(capsys: pytest.CaptureFixture[str]):
     assert "8 of 8 starts valid" in capsys.readouterr().out
 
 
+def test_the_starts_command_writes_where_it_is_told_or_under_the_current_directory(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]):
+    """Never next to the package (site-packages once installed): --out, else docs/img/ under the cwd."""
+    monkeypatch.chdir(tmp_path)
+    assert main(["--picture", "--out", "pictures/start.png"]) == 0
+    written = tmp_path / "pictures" / "start.png"
+    assert written.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert main(["--picture"]) == 0
+    assert (tmp_path / "docs" / "img" / "disentangle-start.png").read_bytes() == written.read_bytes()
+    assert capsys.readouterr().out.split() == ["pictures/start.png", "docs/img/disentangle-start.png"]
+
+
 def test_the_pull_check_finds_ways_out_of_a_start_that_is_not_entangled(env: Disentangle):
     q = np.array(DATA["train"][0]["q"])
     lifted = q + np.clip(up_action(env, q, 0.15), -8, 8) * env.config.max_joint_step  # S above the O

@@ -6,6 +6,11 @@
     python -m common.envs.disentangle_starts --regenerate    # search new starts and ways out, write the file
     python -m common.envs.disentangle_starts --picture       # render a start to docs/img/disentangle-start.png
 
+Whatever it writes goes where its arguments say, relative to the current directory (run it from the
+repository's root to remake the repository's files), never next to the installed package:
+``--regenerate`` writes ``--file`` (default :data:`REGENERATE_FILE`), ``--picture`` writes ``--out``
+(default :data:`PICTURE_FILE`). ``--validate`` reads ``--file`` (default: the package's starts file).
+
 How the starts are made (``--regenerate``)
     Each start is first a pose of the S relative to the O (:class:`StartSpec`): the S's lower bowl
     around the O's top bar, its plane across the bar at ``inset`` from the centre line of a side bar
@@ -70,7 +75,11 @@ from common.envs.disentangle import (
     quat_matrix,
 )
 
-PICTURE_FILE = Path(__file__).resolve().parents[2] / "docs" / "img" / "disentangle-start.png"
+PICTURE_FILE = Path("docs") / "img" / "disentangle-start.png"
+"""Where ``--picture`` writes by default, relative to the current directory."""
+REGENERATE_FILE = Path("common") / "envs" / "data" / "disentangle_starts.json"
+"""Where ``--regenerate`` writes by default, relative to the current directory (the repository's root:
+its starts file; the package reads the one it was installed with, :data:`STARTS_FILE`)."""
 PULL_DISTANCE = 0.5
 PULL_SPACING = 0.0025
 PULL_DIRECTIONS = 200
@@ -441,7 +450,7 @@ def clearances(env: Disentangle, q: Sequence[float] | np.ndarray) -> tuple[float
 # ---- regenerate, validate, picture --------------------------------------------------------------------
 
 
-def regenerate(path: Path = STARTS_FILE, seed: int = 0, n_seeds: int = 300, verbose: bool = True) -> dict[str, Any]:
+def regenerate(path: Path, seed: int = 0, n_seeds: int = 300, verbose: bool = True) -> dict[str, Any]:
     """Search the starts and their ways out and write them to ``path``."""
     rng = np.random.default_rng(seed)
     cor = corridor()
@@ -554,7 +563,7 @@ def validate(path: Path = STARTS_FILE, verbose: bool = True) -> list[StartCheck]
     return results
 
 
-def picture(path: Path = PICTURE_FILE, start: int = 0) -> Path:
+def picture(path: Path, start: int = 0) -> Path:
     """A picture of training start ``start``: the whole scene and a close-up of the hook, side by side."""
     from common.envs.render import write_png
 
@@ -579,17 +588,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     mode = parser.add_mutually_exclusive_group()
     mode.add_argument("--validate", action="store_true", help="check the starts file (the default)")
     mode.add_argument("--regenerate", action="store_true", help="search new starts and ways out, write the file")
-    mode.add_argument("--picture", action="store_true", help=f"render training start 0 to {PICTURE_FILE}")
-    parser.add_argument("--file", type=Path, default=STARTS_FILE, help="the starts file")
+    mode.add_argument("--picture", action="store_true", help="render training start 0 to --out")
+    parser.add_argument("--file", type=Path, default=None,
+                        help=f"the starts file (default: --validate reads the package's, --regenerate writes "
+                             f"{REGENERATE_FILE} under the current directory)")
+    parser.add_argument("--out", type=Path, default=PICTURE_FILE,
+                        help=f"where --picture writes (default: {PICTURE_FILE} under the current directory)")
     parser.add_argument("--seed", type=int, default=0, help="random seed of --regenerate")
     args = parser.parse_args(argv)
     if args.regenerate:
-        regenerate(args.file, seed=args.seed)
-        return 0 if all(c.ok for c in validate(args.file)) else 1
+        target = args.file or REGENERATE_FILE
+        regenerate(target, seed=args.seed)
+        return 0 if all(c.ok for c in validate(target)) else 1
     if args.picture:
-        print(picture())
+        print(picture(args.out))
         return 0
-    results = validate(args.file)
+    results = validate(args.file or STARTS_FILE)
     failed = [c.name for c in results if not c.ok]
     print(f"{len(results) - len(failed)} of {len(results)} starts valid" + (f"; failed: {failed}" if failed else ""))
     return 1 if failed else 0
