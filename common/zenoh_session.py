@@ -11,7 +11,7 @@ Use the session in a ``with`` block (or close it in ``finally``)::
     with open_session(cfg) as session:
         ...
 
-Choices that come from measurements (see FACTS.md, Zenoh section):
+Choices, each with the Zenoh behaviour it rests on:
 
 - Multicast and gossip scouting are off unless asked for: on one host they make sessions find each
   other in ways tests do not control, Docker does not carry multicast, and a cluster joins by

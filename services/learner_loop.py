@@ -250,7 +250,7 @@ def run(args: ServiceArgs, role: str) -> int:
         status_pub.put(encode(status(), shape.limits))
         say(f"stopping: {counters['ingested']} transitions ingested, {counters['updates']} updates, "
             f"version {counters['version']}, dropped {drops.snapshot()}")
-        time.sleep(svc.linger_s)  # a closing session drops what is still queued (FACTS.md)
+        time.sleep(svc.linger_s)  # a closing session drops what is still queued: let it go out first
         token.undeclare()
     return 0
 

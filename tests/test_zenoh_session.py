@@ -179,7 +179,7 @@ def test_encoded_batch_travels_from_client_to_client_through_the_router(router_p
     received: queue.Queue[tuple[str, bytes]] = queue.Queue()
     with open_session(loopback_client_config(router_port)) as learner, \
             open_session(loopback_client_config(router_port)) as actor:
-        # the callback only hands off (FACTS: keep subscriber callbacks fast)
+        # the callback only hands off: a slow callback under CongestionControl.BLOCK throttles every subscriber
         learner.declare_subscriber(KEYS.transitions_sub("protagonist"),
                                    lambda s: received.put((str(s.key_expr), s.payload.to_bytes())))
         pub = actor.declare_publisher(KEYS.transitions("protagonist", "actor-1"))
@@ -212,7 +212,7 @@ def test_other_runs_keys_are_not_received(router_port: int) -> None:
 def test_liveliness_token_appears_and_disappears_when_its_session_closes(router_port: int) -> None:
     events: queue.Queue[tuple[zenoh.SampleKind, str]] = queue.Queue()
     with open_session(loopback_client_config(router_port)) as coordinator:
-        # FACTS: a subscriber with history=True was reliable where liveliness().get() sometimes missed tokens
+        # measured: a subscriber with history=True was reliable where liveliness().get() sometimes missed tokens
         coordinator.liveliness().declare_subscriber(
             KEYS.alive_sub(), lambda s: events.put((s.kind, str(s.key_expr))), history=True)
         token_key = KEYS.alive("actor", "actor-7")
@@ -232,7 +232,7 @@ def test_liveliness_token_appears_and_disappears_when_its_session_closes(router_
 
 
 def test_dropped_token_is_undeclared(router_port: int) -> None:
-    """Not in FACTS.md, measured here: a token must stay referenced for as long as the process lives."""
+    """Measured here: a token must stay referenced for as long as the process lives."""
     events: queue.Queue[str] = queue.Queue()
     with open_session(loopback_client_config(router_port)) as actor, \
             open_session(loopback_client_config(router_port)) as coordinator:
@@ -302,7 +302,7 @@ def test_status_queryable_replies_on_its_own_key(router_port: int) -> None:
                       counters={"updates": 3}, dropped={"bad_shape": 1}, info={})
 
     def answer(query: zenoh.Query) -> None:
-        query.reply(status_key, encode(snapshot))  # FACTS: reply on a concrete key, not the query's wildcard
+        query.reply(status_key, encode(snapshot))  # reply on a concrete key, not the query's wildcard
 
     with open_session(loopback_client_config(router_port)) as learner, \
             open_session(loopback_client_config(router_port)) as tool:

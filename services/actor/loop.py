@@ -431,7 +431,7 @@ def run(args: ServiceArgs) -> int:
         say(f"stopping: {shared.episodes_reported} episodes, {shared.steps} steps, "
             f"{shared.transitions_sent} transitions sent, {shared.waits} waits for credit ({shared.wait_s:.1f} s), "
             f"{sum(s.swaps for s in shared.slots.values())} weight swaps, dropped {shared.drops.snapshot()}")
-        time.sleep(svc.linger_s)  # a closing session drops what is still queued (FACTS.md)
+        time.sleep(svc.linger_s)  # a closing session drops what is still queued: let it go out first
         token.undeclare()
     return 0
 
