@@ -256,11 +256,11 @@ def run(args: ServiceArgs, role: str) -> int:
 
 
 def main(role: str) -> int:
-    from services.runtime import parser, service_args
+    from services.runtime import exit_on_setup_error, parser, service_args
 
     service = f"learner_{role}"
     args = parser(service, f"The {role} learner: replay buffer, SAC updates, versioned weights.").parse_args()
-    return run(service_args(service, args), role)
+    return exit_on_setup_error(service, lambda: run(service_args(service, args), role))
 
 
 __all__ = ["main", "run"]

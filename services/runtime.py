@@ -10,6 +10,7 @@ import contextlib
 import ctypes
 import json
 import os
+import re
 import signal
 import sys
 import threading
@@ -23,6 +24,7 @@ from common.atomic import atomic_write
 from common.envs.factory import make_env
 from common.envs.starts import horizon
 from common.service_config import ServiceRunConfig, load_service_config
+from common.zenoh_session import ZenohSetupError
 
 
 @dataclass
@@ -52,6 +54,21 @@ def service_args(service: str, args: argparse.Namespace) -> ServiceArgs:
     cfg = load_service_config(args.config, args.set)
     run_dir = Path(args.run_dir) if args.run_dir else Path("runs") / cfg.service.run_id
     return ServiceArgs(cfg, run_dir, args.connect, args.id or default_process_id(service, os.getpid()))
+
+
+def exit_on_setup_error(service: str, main: Callable[[], int]) -> int:
+    """``main()``, or 1 with one line on stderr where Zenoh could not be set up (no router at the
+    endpoint, a port already taken, a bad Zenoh config): a deployment error, not a bug, so no traceback."""
+    try:
+        return main()
+    except ZenohSetupError as exc:
+        print(f"{service}: {one_line(exc)}", file=sys.stderr, flush=True)
+        return 1
+
+
+def one_line(exc: BaseException) -> str:
+    """``exc``'s message on one line, without the Rust source location Zenoh appends (`` at /...rs:447.``)."""
+    return re.sub(r"\s+at \S+?\.rs:\d+\.?", "", " ".join(str(exc).split()))
 
 
 def default_process_id(service: str, pid: int) -> str:

@@ -351,6 +351,34 @@ def test_a_learner_answers_a_status_query_that_comes_before_its_loop_has_begun(t
     assert code == 0
 
 
+@pytest.mark.parametrize("service", ["actor", "coordinator", "learner_protagonist", "learner_adversary"])
+def test_a_service_with_no_router_says_so_in_one_line_and_exits_non_zero(tmp_path: Path, port: int,
+                                                                          service: str) -> None:
+    where = f"tcp/127.0.0.1:{port}"  # nobody listens there
+    out = subprocess.run([sys.executable, "-m", f"services.{service}", "--config", str(SMOKE), "--connect", where,
+                          "--run-dir", str(tmp_path), "--id", service,
+                          "--set", "service.zenoh.connect_timeout_ms=500"],
+                         cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
+    assert out.returncode != 0
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"{service}: ") and where in lines[0], out.stderr
+    assert "Traceback" not in out.stderr and ".rs:" not in lines[0], out.stderr
+
+
+def test_a_router_whose_port_is_taken_says_so_in_one_line_and_exits_non_zero() -> None:
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        where = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+        out = subprocess.run([sys.executable, "-m", "services.router", "--listen", where],
+                             cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("router: ") and where in lines[0], out.stderr
+
+
 def test_the_actor_does_not_import_torch() -> None:
     code = ("import sys; import services.actor.loop, services.actor.__main__; "
             "print('torch' in sys.modules)")

@@ -22,7 +22,7 @@ import zenoh
 from common.keys import RunKeys
 from common.messages import DropCounter, PhaseAnnouncement, RunShape, decode_or_drop
 from common.zenoh_session import ZenohConfig, open_session
-from services.runtime import stop_event
+from services.runtime import exit_on_setup_error, stop_event
 
 TICK_S = 0.1
 LEAVE_TIMEOUT_S = 10.0
@@ -126,4 +126,4 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(exit_on_setup_error("router", main))
