@@ -29,7 +29,7 @@ def _run(args: argparse.Namespace) -> int:
 def _status(args: argparse.Namespace) -> int:
     from services.launch import status
 
-    return status(args.run, connect=args.connect, as_json=args.json)
+    return status(args.run, connect=args.connect, as_json=args.json, overrides=args.set)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -59,6 +59,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="Zenoh endpoint of the run's router (default: the one in the config)")
     p.add_argument("--json", action="store_true", help="one JSON object per process")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="the same overrides as arl run got (e.g. --set service.run_id=mine), applied to the config")
     p.set_defaults(func=_status)
 
     p = sub.add_parser("demo", help="step both of the paper's environments and write pictures of them")

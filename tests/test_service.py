@@ -379,6 +379,33 @@ def test_a_router_whose_port_is_taken_says_so_in_one_line_and_exits_non_zero() -
     assert len(lines) == 1 and lines[0].startswith("router: ") and where in lines[0], out.stderr
 
 
+def test_arl_status_takes_the_same_overrides_as_arl_run(tmp_path: Path, router_port: int) -> None:
+    """Pointed at a config file, ``arl status`` asks for the run that ``--set`` makes of it (its run id)."""
+    where = f"tcp/127.0.0.1:{router_port}"
+    actor = subprocess.Popen([sys.executable, "-m", "services.actor", "--config", str(SMOKE), "--connect", where,
+                              "--run-dir", str(tmp_path), "--id", "actor-renamed", "--set", "service.run_id=renamed"],
+                             cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def arl_status(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "common.cli", "status", str(SMOKE), "--connect", where, *args],
+                              cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)
+
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            found = arl_status("--set", "service.run_id=renamed", "--json")
+            if found.returncode != 1 or time.monotonic() > deadline:  # 1: nobody answered (yet)
+                break
+            time.sleep(0.5)
+        other = arl_status()
+    finally:
+        actor.send_signal(signal.SIGTERM)
+        actor.wait(timeout=30)
+    assert found.returncode == 0, found.stdout + found.stderr
+    assert [json.loads(line)["process_id"] for line in found.stdout.splitlines()] == ["actor-renamed"]
+    assert other.returncode == 1 and "no process of run 'smoke' answered" in other.stdout
+
+
 def test_the_actor_does_not_import_torch() -> None:
     code = ("import sys; import services.actor.loop, services.actor.__main__; "
             "print('torch' in sys.modules)")
