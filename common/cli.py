@@ -79,9 +79,13 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except Exception as exc:  # a clean message for the errors users make; tracebacks for our own bugs
         from common.config import ConfigError
+        from common.zenoh_session import ZenohSetupError
 
         if isinstance(exc, (ConfigError, FileNotFoundError)):
             print(f"arl: {exc}", file=sys.stderr)
+            return 2
+        if isinstance(exc, ZenohSetupError):  # e.g. no router at the endpoint
+            print(f"arl: {exc.one_line()}", file=sys.stderr)
             return 2
         raise
 

@@ -62,6 +62,11 @@ _ENDPOINT_RE: Final = re.compile(r"[a-z0-9]+/\S+")
 class ZenohSetupError(RuntimeError):
     """Zenoh refused the config or could not open the session (e.g. no router to connect to)."""
 
+    def one_line(self) -> str:
+        """The message on one line, for users: without the Rust source location Zenoh appends to its
+        errors (`` at /root/.cargo/.../orchestrator.rs:447.``)."""
+        return re.sub(r"\s+at \S+?\.rs:\d+\.?", "", " ".join(str(self).split()))
+
 
 @dataclass
 class ZenohConfig:

@@ -10,7 +10,6 @@ import contextlib
 import ctypes
 import json
 import os
-import re
 import signal
 import sys
 import threading
@@ -62,13 +61,8 @@ def exit_on_setup_error(service: str, main: Callable[[], int]) -> int:
     try:
         return main()
     except ZenohSetupError as exc:
-        print(f"{service}: {one_line(exc)}", file=sys.stderr, flush=True)
+        print(f"{service}: {exc.one_line()}", file=sys.stderr, flush=True)
         return 1
-
-
-def one_line(exc: BaseException) -> str:
-    """``exc``'s message on one line, without the Rust source location Zenoh appends (`` at /...rs:447.``)."""
-    return re.sub(r"\s+at \S+?\.rs:\d+\.?", "", " ".join(str(exc).split()))
 
 
 def default_process_id(service: str, pid: int) -> str:

@@ -365,6 +365,15 @@ def test_a_service_with_no_router_says_so_in_one_line_and_exits_non_zero(tmp_pat
     assert "Traceback" not in out.stderr and ".rs:" not in lines[0], out.stderr
 
 
+def test_arl_status_with_no_router_says_so_in_one_line(port: int) -> None:
+    where = f"tcp/127.0.0.1:{port}"  # nobody listens there
+    out = subprocess.run([sys.executable, "-m", "common.cli", "status", str(SMOKE), "--connect", where],
+                         cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("arl: ") and where in lines[0], out.stderr
+
+
 def test_a_router_whose_port_is_taken_says_so_in_one_line_and_exits_non_zero() -> None:
     import socket
 
