@@ -11,7 +11,7 @@ Use the session in a ``with`` block (or close it in ``finally``)::
     with open_session(cfg) as session:
         ...
 
-Choices that come from measurements (see FACTS.md, Zenoh section):
+Choices, each with the Zenoh behaviour it rests on:
 
 - Multicast and gossip scouting are off unless asked for: on one host they make sessions find each
   other in ways tests do not control, Docker does not carry multicast, and a cluster joins by
@@ -61,6 +61,11 @@ _ENDPOINT_RE: Final = re.compile(r"[a-z0-9]+/\S+")
 
 class ZenohSetupError(RuntimeError):
     """Zenoh refused the config or could not open the session (e.g. no router to connect to)."""
+
+    def one_line(self) -> str:
+        """The message on one line, for users: without the Rust source location Zenoh appends to its
+        errors (`` at /root/.cargo/.../orchestrator.rs:447.``)."""
+        return re.sub(r"\s+at \S+?\.rs:\d+\.?", "", " ".join(str(self).split()))
 
 
 @dataclass

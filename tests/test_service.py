@@ -318,6 +318,103 @@ def test_malformed_messages_are_dropped_counted_and_crash_nothing(tmp_path: Path
     assert codes == {name: 0 for name in procs}
 
 
+def test_a_learner_answers_a_status_query_that_comes_before_its_loop_has_begun(tmp_path: Path,
+                                                                               router_port: int) -> None:
+    """Its status queryable is up before its late-join query for the phase; held unanswered here, that
+    query keeps the learner there (for its 1 s timeout) while a status query asks: it must be answered."""
+    import threading
+
+    cfg = yaml.safe_load(SMOKE.read_text())
+    cfg["service"].update(run_id="early")
+    cfg_path = tmp_path / "config.yaml"
+    cfg_path.write_text(yaml.safe_dump(cfg))
+    keys = RunKeys("early")
+    held: list[zenoh.Query] = []
+    asked = threading.Event()
+
+    def on_phase_query(query: zenoh.Query) -> None:  # no reply yet: the query stays open while it is held
+        held.append(query)
+        asked.set()
+
+    with open_session(loopback_client_config(router_port)) as session:
+        session.declare_queryable(keys.phase, on_phase_query)
+        proc = _start("services.learner_protagonist", cfg_path, router_port, tmp_path, "early")
+        try:
+            assert asked.wait(90), "the learner never asked for the phase"
+            statuses = query_status(session, keys, "learner_protagonist", timeout_s=0.5)
+            held.clear()
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            code = proc.wait(timeout=30)
+    assert [st.process_id for st in statuses] == ["early"]
+    assert statuses[0].counters["updates_per_s"] == 0.0 and statuses[0].counters["updates"] == 0
+    assert code == 0
+
+
+@pytest.mark.parametrize("service", ["actor", "coordinator", "learner_protagonist", "learner_adversary"])
+def test_a_service_with_no_router_says_so_in_one_line_and_exits_non_zero(tmp_path: Path, port: int,
+                                                                          service: str) -> None:
+    where = f"tcp/127.0.0.1:{port}"  # nobody listens there
+    out = subprocess.run([sys.executable, "-m", f"services.{service}", "--config", str(SMOKE), "--connect", where,
+                          "--run-dir", str(tmp_path), "--id", service,
+                          "--set", "service.zenoh.connect_timeout_ms=500"],
+                         cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
+    assert out.returncode != 0
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"{service}: ") and where in lines[0], out.stderr
+    assert "Traceback" not in out.stderr and ".rs:" not in lines[0], out.stderr
+
+
+def test_arl_status_with_no_router_says_so_in_one_line(port: int) -> None:
+    where = f"tcp/127.0.0.1:{port}"  # nobody listens there
+    out = subprocess.run([sys.executable, "-m", "common.cli", "status", str(SMOKE), "--connect", where],
+                         cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("arl: ") and where in lines[0], out.stderr
+
+
+def test_a_router_whose_port_is_taken_says_so_in_one_line_and_exits_non_zero() -> None:
+    import socket
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        where = f"tcp/127.0.0.1:{taken.getsockname()[1]}"
+        out = subprocess.run([sys.executable, "-m", "services.router", "--listen", where],
+                             cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)
+    assert out.returncode != 0
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("router: ") and where in lines[0], out.stderr
+
+
+def test_arl_status_takes_the_same_overrides_as_arl_run(tmp_path: Path, router_port: int) -> None:
+    """Pointed at a config file, ``arl status`` asks for the run that ``--set`` makes of it (its run id)."""
+    where = f"tcp/127.0.0.1:{router_port}"
+    actor = subprocess.Popen([sys.executable, "-m", "services.actor", "--config", str(SMOKE), "--connect", where,
+                              "--run-dir", str(tmp_path), "--id", "actor-renamed", "--set", "service.run_id=renamed"],
+                             cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def arl_status(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([sys.executable, "-m", "common.cli", "status", str(SMOKE), "--connect", where, *args],
+                              cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)
+
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            found = arl_status("--set", "service.run_id=renamed", "--json")
+            if found.returncode != 1 or time.monotonic() > deadline:  # 1: nobody answered (yet)
+                break
+            time.sleep(0.5)
+        other = arl_status()
+    finally:
+        actor.send_signal(signal.SIGTERM)
+        actor.wait(timeout=30)
+    assert found.returncode == 0, found.stdout + found.stderr
+    assert [json.loads(line)["process_id"] for line in found.stdout.splitlines()] == ["actor-renamed"]
+    assert other.returncode == 1 and "no process of run 'smoke' answered" in other.stdout
+
+
 def test_the_actor_does_not_import_torch() -> None:
     code = ("import sys; import services.actor.loop, services.actor.__main__; "
             "print('torch' in sys.modules)")
