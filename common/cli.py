@@ -13,6 +13,27 @@ def _train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _report(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from common.arl.report import run_figures, set_curves
+
+    target = Path(args.path)
+    if not target.is_dir():
+        raise FileNotFoundError(f"{target}: not a run directory or a set of runs")
+    if (target / "config.yaml").exists():
+        written = [str(target / name) for name in run_figures(target)]
+    else:
+        written = [str(target / sub.name / name) for sub in sorted(target.iterdir())
+                   if (sub / "config.yaml").exists() for name in run_figures(sub)]
+        curves = set_curves(target)
+        written += [curves] if curves else []
+    if not written:
+        raise FileNotFoundError(f"{target}: no evaluations found (metrics.jsonl / evaluations.json)")
+    print("\n".join(written))
+    return 0
+
+
 def _demo(args: argparse.Namespace) -> int:
     from common.demo import demo
 
@@ -62,6 +83,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="the same overrides as arl run got (e.g. --set service.run_id=mine), applied to the config")
     p.set_defaults(func=_status)
+
+    p = sub.add_parser("report", help="draw the figures of a run, or of a set of runs, from their saved files")
+    p.add_argument("path", help="a run directory (with config.yaml) or a directory of METHOD-seedN runs")
+    p.set_defaults(func=_report)
 
     p = sub.add_parser("demo", help="step both of the paper's environments and write pictures of them")
     p.add_argument("--out", default="runs/demo", help="where the pictures go (default: runs/demo)")

@@ -122,6 +122,21 @@ def test_smoke_run_with_two_actors_completes_with_exact_counts(tmp_path: Path) -
     check_final_evaluation(tmp_path)
 
 
+@pytest.mark.slow
+def test_a_held_and_exploring_adversary_runs_the_same_algorithm_in_the_service(tmp_path: Path) -> None:
+    """``adversary_action_repeat`` and ``adversary_epsilon`` (docs/algorithm.md) through ``arl run``: exact
+    counts, every transition sent reaches its learner, and the adversary sends one transition a decision."""
+    proc = arl_run(tmp_path, "service.actors=2", "arl.adversary_action_repeat=2", "arl.adversary_epsilon=0.3")
+    check_complete_run(tmp_path, proc)
+    ingested = {role: learner_counters(tmp_path, role)["ingested"] for role in ("protagonist", "adversary")}
+    assert sum(ingested.values()) == transitions_sent(tmp_path)
+    episodes = [m for m in metrics(tmp_path) if m["kind"] == "episode" and m["counted"]]
+    # H_A = 4 env steps held 2 at a time: 2 decisions an episode, fewer only where the goal ended it early
+    decisions = sum(-(-m["adversary_steps"] // 2) for m in episodes)
+    assert ingested["adversary"] == decisions
+    assert max(m["adversary_steps"] for m in episodes) == 4 and decisions < sum(m["adversary_steps"] for m in episodes)
+
+
 def check_final_evaluation(out: Path) -> None:
     """The actors' evaluation equals the reference evaluator's, on the protagonist's final checkpoint."""
     from common.arl.evaluate import evaluate

@@ -96,7 +96,7 @@ def run(args: ServiceArgs) -> int:
     clock = PhaseClock(arl.adversary_episodes, arl.protagonist_episodes, arl.iterations)
     counts: Counter[str] = Counter()  # "iteration/phase" -> episodes counted
     totals = {"received": 0, "counted": 0, "uncounted": 0, "duplicates": 0, "steps": 0,
-              "adversary_steps": 0, "eval_episodes": 0, "eval_ignored": 0}
+              "adversary_steps": 0, "adversary_decisions": 0, "eval_episodes": 0, "eval_ignored": 0}
     seq = 0
     evaluations: list[dict[str, Any]] = []
     # Tickets of the current (iteration, phase): issued to each actor, and its episodes counted.
@@ -312,7 +312,7 @@ def run(args: ServiceArgs) -> int:
                 st = learner_status[name]
                 done_steps += _counter(st, "ingested") - _counter(st, "backlog")
             if "learner_adversary" not in learners:  # a random adversary's steps are not sent anywhere
-                done_steps += totals["adversary_steps"]
+                done_steps += totals["adversary_decisions"]  # an actor's credit counts policy decisions
             pool = int(done_steps) + svc.max_lag_steps + written_off - credits_dead - sum(credits.values())
             if not holders:
                 return changed
@@ -388,6 +388,7 @@ def run(args: ServiceArgs) -> int:
                 totals["received"] += 1
                 totals["steps"] += r.adversary_steps + r.protagonist_steps
                 totals["adversary_steps"] += r.adversary_steps
+                totals["adversary_decisions"] += -(-r.adversary_steps // arl.adversary_action_repeat)
                 counted = (not r.is_eval and not clock.done and r.iteration == clock.iteration
                            and r.phase == clock.phase)
                 if counted:
