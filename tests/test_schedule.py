@@ -53,3 +53,27 @@ def test_arl_config_rejects_inconsistent_baselines():
         parse(ARLConfig, {"adversary": "sac", "adversary_horizon": 0})
     with pytest.raises(ConfigError, match="must be one of"):
         parse(ARLConfig, {"adversary": "greedy"})
+
+
+def test_the_adversary_horizon_is_fixed_unless_a_minimum_makes_it_a_uniform_draw():
+    import numpy as np
+
+    from common.arl.config import ARLConfig
+
+    rng = np.random.default_rng(0)
+    assert ARLConfig(adversary_horizon=100).draw_adversary_horizon(rng) == 100
+    drawn = [ARLConfig(adversary_horizon=10, adversary_horizon_min=3).draw_adversary_horizon(rng) for _ in range(2000)]
+    assert set(drawn) == set(range(3, 11))  # both ends included, nothing outside
+    assert abs(np.mean(drawn) - 6.5) < 0.15
+
+
+def test_the_adversary_extensions_are_checked_and_each_error_names_its_key():
+    from common.arl.config import ARLConfig
+
+    errors = ARLConfig(adversary_horizon=10, adversary_horizon_min=11, adversary_action_repeat=0,
+                       adversary_epsilon=1.5).validate()
+    assert any(e.startswith("adversary_horizon_min:") for e in errors)
+    assert any(e.startswith("adversary_action_repeat:") for e in errors)
+    assert any(e.startswith("adversary_epsilon:") for e in errors)
+    assert any(e.startswith("adversary_epsilon:") and "'sac'" in e
+               for e in ARLConfig(adversary="random", adversary_episodes=0, adversary_epsilon=0.1).validate())

@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
+
 
 @dataclass
 class ARLConfig:
@@ -32,6 +34,11 @@ class ARLConfig:
         *Extension* (the paper: 0). The probability that a decision of the learning adversary is
         uniformly random instead of its policy's, in every phase: exploration that does not decay with
         the adversary's entropy. See ``docs/algorithm.md``.
+    adversary_horizon_min:
+        *Extension* (the paper: null, every episode's adversary acts ``adversary_horizon`` steps). When
+        set, each episode's adversary horizon is drawn uniformly from ``[adversary_horizon_min,
+        adversary_horizon]``: the protagonist takes over anywhere along the adversary's way, not only at
+        its end. See ``docs/algorithm.md``.
     """
 
     adversary: Literal["sac", "random", "none"] = "sac"
@@ -41,6 +48,7 @@ class ARLConfig:
     iterations: int = 50
     adversary_action_repeat: int = 1
     adversary_epsilon: float = 0.0
+    adversary_horizon_min: int | None = None
 
     def validate(self) -> list[str]:
         errors = []
@@ -67,9 +75,19 @@ class ARLConfig:
         if self.adversary_epsilon > 0 and self.adversary != "sac":
             errors.append(f"adversary_epsilon: only a learning adversary ('sac') has a policy to explore "
                           f"around, got adversary '{self.adversary}'")
+        if self.adversary_horizon_min is not None and not 1 <= self.adversary_horizon_min <= self.adversary_horizon:
+            errors.append(f"adversary_horizon_min: must be between 1 and adversary_horizon "
+                          f"({self.adversary_horizon}), got {self.adversary_horizon_min}")
         if self.iterations < 1:
             errors.append(f"iterations: must be at least 1, got {self.iterations}")
         return errors
+
+    def draw_adversary_horizon(self, rng: np.random.Generator) -> int:
+        """The adversary's horizon for one episode: ``adversary_horizon``, or a uniform draw from
+        ``[adversary_horizon_min, adversary_horizon]`` when that is set."""
+        if self.adversary_horizon_min is None:
+            return self.adversary_horizon
+        return int(rng.integers(self.adversary_horizon_min, self.adversary_horizon + 1))
 
     @property
     def total_episodes(self) -> int:

@@ -164,7 +164,7 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
         while not clock.done:
             iteration, phase = clock.iteration, clock.phase
             result: EpisodeResult = run_episode(
-                env, protagonist_act, adversary, arl.adversary_horizon, value, sink,
+                env, protagonist_act, adversary, arl.draw_adversary_horizon(rng), value, sink,
                 seed=int(rng.integers(2**31)), adversary_repeat=arl.adversary_action_repeat)
             episode += 1
             env_steps += result.adversary_steps + result.protagonist_steps

@@ -387,7 +387,8 @@ def run(args: ServiceArgs) -> int:
                                    last_version={PROTAGONIST: 0, ADVERSARY: 0})
                     env.returns = {PROTAGONIST: 0.0, ADVERSARY: 0.0}
                     try:
-                        result = run_episode(env, protagonist, adversary, cfg.arl.adversary_horizon, None, sink,
+                        result = run_episode(env, protagonist, adversary, cfg.arl.draw_adversary_horizon(rng),
+                                             None, sink,
                                              seed=int(rng.integers(2**31)),
                                              adversary_repeat=cfg.arl.adversary_action_repeat)
                     except StopEpisodeError:
