@@ -119,26 +119,31 @@ def run_figures(run_dir: str | Path) -> list[str]:
     if len(checkpoints) > 8:  # at most 8 panels, evenly spread, the last one included
         idx = np.unique(np.linspace(0, len(checkpoints) - 1, 8).round().astype(int))
         checkpoints = [checkpoints[i] for i in idx]
-    panels = len(checkpoints) + (3 if cells else 0)
-    if panels == 0:
+    if not checkpoints and not cells:
         return written
-    fig, axes = plt.subplots(1, panels, figsize=(2.6 * panels, 3.2), squeeze=False)
-    axes = axes[0]
-    top = max([max(e["instruments"]["handover_counts"].values()) for e in checkpoints] or [1])
-    for ax, e in zip(axes, checkpoints, strict=False):
+    # top row: where the adversary handed over, per checkpoint; bottom row: the final values
+    ncols = max(len(checkpoints), 3)
+    fig, grid = plt.subplots(2, ncols, figsize=(2.3 * ncols, 5.4), squeeze=False)
+    for ax in grid.ravel():
+        ax.axis("off")
+    top_row, axes = grid[0], grid[1]
+    im = None
+    for ax, e in zip(top_row, checkpoints, strict=False):
+        ax.axis("on")
         counts = {tuple(int(x) for x in k.split(",")): float(v) for k, v in e["instruments"]["handover_counts"].items()}
         share = {k: v / sum(counts.values()) for k, v in counts.items()}
         im = _draw_maze(ax, maze, _grid(maze, share), 0.0, max(share.values()) if share else 1.0, cmap="magma")
         ax.set_title(f"hand-overs to ep {e['episode']}", fontsize=8)
-    del top
-    if checkpoints:
-        fig.colorbar(im, ax=axes[len(checkpoints) - 1], fraction=0.046, pad=0.02, label="share")
+    if im is not None:
+        fig.colorbar(im, ax=top_row[len(checkpoints) - 1], fraction=0.046, pad=0.02, label="share")
     if cells:
         returns = {c: p["return"] for c, p in zip(cells, final["per_start"], strict=True)}
         vp = dict(zip(cells, inst["value_protagonist"], strict=True))
         lo = min(min(returns.values()), min(vp.values()))
         hi = max(max(returns.values()), max(vp.values()))
-        base = len(checkpoints)
+        base = 0
+        for ax in axes[:3]:
+            ax.axis("on")
         _draw_maze(axes[base], maze, _grid(maze, returns), lo, hi)
         axes[base].set_title("true return", fontsize=8)
         im = _draw_maze(axes[base + 1], maze, _grid(maze, vp), lo, hi)
@@ -151,6 +156,7 @@ def run_figures(run_dir: str | Path) -> list[str]:
             fig.colorbar(im, ax=axes[base + 2], fraction=0.046, pad=0.02)
         else:
             axes[base + 2].axis("off")
+        axes[0].set_title(f"true return, ep {final['episode']}", fontsize=8)
     fig.tight_layout()
     fig.savefig(run_dir / "instruments.png", dpi=110)
     plt.close(fig)
