@@ -83,6 +83,6 @@ def test_arl_train_records_hand_overs_and_instruments_and_arl_report_draws_them(
     again = adversary_optimum(graph, values, cfg["arl"]["adversary_horizon"], cfg["adversary"]["gamma"], 1.0)
     assert inst["optimum_value"] == pytest.approx(again.value, abs=1e-3)
     assert inst["worst_reachable_value"] == pytest.approx(min(inst["value_protagonist"]), abs=1e-3)
-    assert 0 < inst["adversary/alpha"] and 0 < inst["protagonist/alpha"]
+    assert inst["adversary/alpha"] > 0 and inst["protagonist/alpha"] > 0
     assert run_figures(out) == ["curve.png", "instruments.png"]
     assert (out / "instruments.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -77,3 +77,18 @@ def test_the_adversary_extensions_are_checked_and_each_error_names_its_key():
     assert any(e.startswith("adversary_epsilon:") for e in errors)
     assert any(e.startswith("adversary_epsilon:") and "'sac'" in e
                for e in ARLConfig(adversary="random", adversary_episodes=0, adversary_epsilon=0.1).validate())
+
+
+def test_a_share_of_protagonist_episodes_gets_the_random_adversary_and_no_draw_is_made_without_it():
+    import numpy as np
+
+    from common.arl.config import ARLConfig
+
+    rng = np.random.default_rng(1)
+    mixed = ARLConfig(adversary_random_share=0.3)
+    picks = [mixed.random_adversary_episode("protagonist", rng) for _ in range(4000)]
+    assert 0.27 < np.mean(picks) < 0.33
+    assert not any(mixed.random_adversary_episode("adversary", rng) for _ in range(100))  # it learns on-policy
+    state = rng.bit_generator.state
+    assert not ARLConfig().random_adversary_episode("protagonist", rng)
+    assert rng.bit_generator.state == state

@@ -124,9 +124,11 @@ def test_smoke_run_with_two_actors_completes_with_exact_counts(tmp_path: Path) -
 
 @pytest.mark.slow
 def test_a_held_and_exploring_adversary_runs_the_same_algorithm_in_the_service(tmp_path: Path) -> None:
-    """``adversary_action_repeat`` and ``adversary_epsilon`` (docs/algorithm.md) through ``arl run``: exact
-    counts, every transition sent reaches its learner, and the adversary sends one transition a decision."""
-    proc = arl_run(tmp_path, "service.actors=2", "arl.adversary_action_repeat=2", "arl.adversary_epsilon=0.3")
+    """``adversary_action_repeat``, ``adversary_epsilon`` and ``adversary_random_share`` (docs/algorithm.md)
+    through ``arl run``: exact counts, every transition sent reaches its learner, and the adversary sends
+    one transition a decision."""
+    proc = arl_run(tmp_path, "service.actors=2", "arl.adversary_action_repeat=2", "arl.adversary_epsilon=0.3",
+                   "arl.adversary_random_share=0.5")
     check_complete_run(tmp_path, proc)
     ingested = {role: learner_counters(tmp_path, role)["ingested"] for role in ("protagonist", "adversary")}
     assert sum(ingested.values()) == transitions_sent(tmp_path)

@@ -39,6 +39,12 @@ class ARLConfig:
         set, each episode's adversary horizon is drawn uniformly from ``[adversary_horizon_min,
         adversary_horizon]``: the protagonist takes over anywhere along the adversary's way, not only at
         its end. See ``docs/algorithm.md``.
+    adversary_random_share:
+        *Extension* (the paper: 0). The probability that a protagonist-phase episode's adversary is the
+        random one (uniform decisions, held like the learning adversary's) instead of the learning
+        adversary: the protagonist's starts are then a mixture of where the adversary aims and where a
+        random walk goes. The adversary learns from those transitions too (off-policy). Adversary-phase
+        episodes always use the learning adversary. See ``docs/algorithm.md``.
     """
 
     adversary: Literal["sac", "random", "none"] = "sac"
@@ -49,6 +55,7 @@ class ARLConfig:
     adversary_action_repeat: int = 1
     adversary_epsilon: float = 0.0
     adversary_horizon_min: int | None = None
+    adversary_random_share: float = 0.0
 
     def validate(self) -> list[str]:
         errors = []
@@ -78,6 +85,11 @@ class ARLConfig:
         if self.adversary_horizon_min is not None and not 1 <= self.adversary_horizon_min <= self.adversary_horizon:
             errors.append(f"adversary_horizon_min: must be between 1 and adversary_horizon "
                           f"({self.adversary_horizon}), got {self.adversary_horizon_min}")
+        if not 0.0 <= self.adversary_random_share <= 1.0:
+            errors.append(f"adversary_random_share: must be in [0, 1], got {self.adversary_random_share}")
+        if self.adversary_random_share > 0 and self.adversary != "sac":
+            errors.append(f"adversary_random_share: only a learning adversary ('sac') is mixed with a random "
+                          f"one, got adversary '{self.adversary}'")
         if self.iterations < 1:
             errors.append(f"iterations: must be at least 1, got {self.iterations}")
         return errors
@@ -88,6 +100,13 @@ class ARLConfig:
         if self.adversary_horizon_min is None:
             return self.adversary_horizon
         return int(rng.integers(self.adversary_horizon_min, self.adversary_horizon + 1))
+
+    def random_adversary_episode(self, phase: str, rng: np.random.Generator) -> bool:
+        """Whether this episode's adversary is the random one (``adversary_random_share``); no draw when
+        the share is 0, so runs without it keep their random streams."""
+        if self.adversary_random_share <= 0.0 or phase != "protagonist":
+            return False
+        return bool(rng.random() < self.adversary_random_share)
 
     @property
     def total_episodes(self) -> int:

@@ -163,8 +163,11 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
     with metrics_path.open("w") as metrics:
         while not clock.done:
             iteration, phase = clock.iteration, clock.phase
+            acting_adversary = adversary
+            if adversary is not None and arl.random_adversary_episode(phase, rng):
+                acting_adversary = explore(adversary, act_dim, 1.0, rng)  # uniform decisions this episode
             result: EpisodeResult = run_episode(
-                env, protagonist_act, adversary, arl.draw_adversary_horizon(rng), value, sink,
+                env, protagonist_act, acting_adversary, arl.draw_adversary_horizon(rng), value, sink,
                 seed=int(rng.integers(2**31)), adversary_repeat=arl.adversary_action_repeat)
             episode += 1
             env_steps += result.adversary_steps + result.protagonist_steps

@@ -387,7 +387,10 @@ def run(args: ServiceArgs) -> int:
                                    last_version={PROTAGONIST: 0, ADVERSARY: 0})
                     env.returns = {PROTAGONIST: 0.0, ADVERSARY: 0.0}
                     try:
-                        result = run_episode(env, protagonist, adversary, cfg.arl.draw_adversary_horizon(rng),
+                        acting_adversary = adversary
+                        if adversary is not None and cfg.arl.random_adversary_episode(ticket[1], rng):
+                            acting_adversary = explore(adversary, act_dim, 1.0, rng)  # uniform this episode
+                        result = run_episode(env, protagonist, acting_adversary, cfg.arl.draw_adversary_horizon(rng),
                                              None, sink,
                                              seed=int(rng.integers(2**31)),
                                              adversary_repeat=cfg.arl.adversary_action_repeat)
