@@ -32,6 +32,15 @@ def _status(args: argparse.Namespace) -> int:
     return status(args.run, connect=args.connect, as_json=args.json)
 
 
+def _credentials(args: argparse.Namespace) -> int:
+    from common.credentials import make_credentials
+
+    out = make_credentials(args.folder, args.owner)
+    print(f"arl credentials: one password per role in {out} (files 0600); give every process "
+          f"--set service.credentials={out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="arl", description="Adversarial Reinforcement Learning (ARL) for robot policies.")
@@ -60,6 +69,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Zenoh endpoint of the run's router (default: the one in the config)")
     p.add_argument("--json", action="store_true", help="one JSON object per process")
     p.set_defaults(func=_status)
+
+    p = sub.add_parser("credentials", help="make a folder of fresh Zenoh credentials (one per role) for a run")
+    p.add_argument("folder", help="where the files go (made 0700; files 0600)")
+    p.add_argument("--owner", type=int, default=None, metavar="UID",
+                   help="give the files to this uid (needs root; e.g. 10001, the images' user)")
+    p.set_defaults(func=_credentials)
 
     p = sub.add_parser("demo", help="step both of the paper's environments and write pictures of them")
     p.add_argument("--out", default="runs/demo", help="where the pictures go (default: runs/demo)")

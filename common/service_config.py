@@ -55,6 +55,13 @@ class ServiceConfig:
         How long a process keeps its session open after its last put (a closing session drops what is queued).
     max_message_bytes:
         Largest message any receiver accepts (the codec's limit; Zenoh's is set a little above it).
+    credentials:
+        A folder made by ``arl credentials`` (``arl run`` makes one per run in ``RUN_DIR/credentials``):
+        each process authenticates to the router as its role, and the router enforces the access-control
+        list of :mod:`common.credentials`. Required unless ``insecure``.
+    insecure:
+        ``true``: today's open mode, no authentication and no access control (anyone who reaches the
+        router can join and publish anything); each process says so in one log line.
     """
 
     run_id: str = "run"
@@ -71,6 +78,8 @@ class ServiceConfig:
     status_every_s: float = 0.1
     linger_s: float = 1.0
     max_message_bytes: int = DEFAULT_LIMITS.max_message_bytes
+    credentials: str | None = None
+    insecure: bool = False
 
     def validate(self) -> list[str]:
         errors = []
@@ -94,6 +103,8 @@ class ServiceConfig:
             errors.append(f"linger_s: must be 0 or more, got {self.linger_s}")
         if not 4096 <= self.max_message_bytes <= DEFAULT_LIMITS.max_message_bytes:
             errors.append(f"max_message_bytes: must be in [4096, {DEFAULT_LIMITS.max_message_bytes}]")
+        if self.credentials is not None and not Path(self.credentials).is_dir():
+            errors.append(f"credentials: no such folder {self.credentials!r} (make one with `arl credentials DIR`)")
         errors += [f"zenoh.{p}" for p in self.zenoh.validate()]
         return errors
 
@@ -105,15 +116,35 @@ class ServiceConfig:
     def limits(self) -> Limits:
         return Limits(max_message_bytes=self.max_message_bytes)
 
-    def zenoh_client(self, connect: list[str] | None = None) -> ZenohConfig:
-        """The Zenoh config of a service process (``connect`` overrides the file's endpoints)."""
+    def zenoh_client(self, connect: list[str] | None = None, principal: str | None = None) -> ZenohConfig:
+        """The Zenoh config of a service process (``connect`` overrides the file's endpoints), which
+        authenticates as ``principal`` (a service name, or ``observer``) unless the run is ``insecure``.
+        :class:`common.credentials.CredentialsError` when credentials are needed and missing."""
         z = self.zenoh
+        overrides = dict(z.overrides)
+        if not self.insecure:
+            from common.credentials import CredentialsError, client_overrides
+
+            if principal is None:
+                raise CredentialsError("internal: a secure run's Zenoh client needs its principal")
+            if self.credentials is None:
+                raise CredentialsError(
+                    "service.credentials is not set: give a folder made by `arl credentials DIR` "
+                    "(--set service.credentials=DIR), or --set service.insecure=true for the open mode")
+            overrides.update(client_overrides(self.credentials, principal))
         return ZenohConfig(
             mode=z.mode, connect=list(connect) if connect is not None else list(z.connect), listen=z.listen,
             multicast_scouting=z.multicast_scouting, gossip_scouting=z.gossip_scouting,
             config_file=z.config_file, connect_timeout_ms=z.connect_timeout_ms, lease_ms=z.lease_ms,
             max_message_bytes=self.max_message_bytes + ZENOH_HEADROOM, shared_memory=z.shared_memory,
-            overrides=dict(z.overrides))
+            overrides=overrides)
+
+    def security_line(self) -> str | None:
+        """The one log line of an insecure run (None when secure)."""
+        if not self.insecure:
+            return None
+        return ("INSECURE: service.insecure is true: no authentication and no access control; any client "
+                "that reaches the router can join the run and publish anything")
 
 
 @dataclass

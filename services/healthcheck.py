@@ -78,7 +78,7 @@ def check_service(pid: int, service: str, argv: list[str], timeout_s: float) -> 
     cfg = load_service_config(args.config, args.set)
     process_id = args.id or default_process_id(service, pid)  # as the service made it
     keys = RunKeys(cfg.service.run_id)
-    zc = cfg.service.zenoh_client(args.connect)
+    zc = cfg.service.zenoh_client(args.connect, service)
     zc.connect_timeout_ms = int(timeout_s * 1000)
     shape = RunShape(keys.run_id, 1, 1, cfg.service.limits)  # status messages carry no arrays
     with open_session(zc) as session:

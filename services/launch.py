@@ -26,10 +26,11 @@ from typing import IO, Any
 import yaml
 
 from common.config import to_dict
+from common.credentials import make_credentials
 from common.keys import RunKeys
 from common.messages import RunShape, Status, decode_as
 from common.service_config import ServiceRunConfig, load_service_config
-from common.zenoh_session import ZenohConfig, endpoint, open_session
+from common.zenoh_session import endpoint, open_session
 from services.runtime import PARENT_PID_ENV
 
 STOP_TIMEOUT_S = 15.0
@@ -119,12 +120,15 @@ def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: st
     port = svc.router_port or _free_port()
     ep = endpoint("127.0.0.1", port)
     svc.router_port, svc.zenoh.connect = port, [ep]
+    if not svc.insecure and svc.credentials is None:
+        # Fresh credentials for every start of the run (files 0600): each service is its role at the router.
+        svc.credentials = str(make_credentials(run_dir / "credentials").resolve())
     resolved = run_dir / "config.yaml"
     resolved.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
     say = (lambda text: None) if quiet else (lambda text: print(text, flush=True))
 
     children: list[Child] = []
-    router = _start("router", "services.router", ["--listen", ep], logs)
+    router = _start("router", "services.router", ["--listen", ep, "--config", str(resolved)], logs)
     interrupted = False
 
     def on_term(signum: int, frame: object) -> None:
@@ -148,7 +152,9 @@ def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: st
         say(f"arl run: {len(children)} services on {ep}, run id {svc.run_id!r}, files in {run_dir}")
         coordinator = next(c for c in children if c.name == "coordinator")
         reported: set[str] = set()
-        with open_session(ZenohConfig(mode="client", connect=[ep])) as session:
+        if (insecure := svc.security_line()) is not None:
+            say(f"arl run: {insecure}")
+        with open_session(svc.zenoh_client([ep], "observer")) as session:
             keys = RunKeys(svc.run_id)
             last_line = 0.0
             while coordinator.process.poll() is None:
@@ -194,7 +200,7 @@ def status(target: str | Path, connect: list[str] | None = None, as_json: bool =
     """``arl status``: print every process's status of the run in ``target`` (run dir or its config)."""
     path = Path(target)
     cfg: ServiceRunConfig = load_service_config(path / "config.yaml" if path.is_dir() else path)
-    zc = cfg.service.zenoh_client(connect)
+    zc = cfg.service.zenoh_client(connect, "observer")
     zc.connect_timeout_ms = 2000
     with open_session(zc) as session:
         statuses = query_status(session, RunKeys(cfg.service.run_id))

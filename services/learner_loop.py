@@ -90,7 +90,9 @@ def run(args: ServiceArgs, role: str) -> int:
     last_seq: dict[str, int] = {}
     publish_lock = threading.Lock()
 
-    with open_session(svc.zenoh_client(args.connect)) as session:
+    if (insecure := svc.security_line()) is not None:
+        say(insecure)
+    with open_session(svc.zenoh_client(args.connect, service)) as session:
         def on_transitions(sample: zenoh.Sample) -> None:
             msg = decode_or_drop(sample.payload.to_bytes(), shape, TransitionBatch, drops)
             if msg is None:

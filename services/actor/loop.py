@@ -208,7 +208,9 @@ def run(args: ServiceArgs) -> int:
     roles_needed = [PROTAGONIST] + ([ADVERSARY] if learning_adversary else [])
     started = time.time()
 
-    with open_session(svc.zenoh_client(args.connect)) as session:
+    if (insecure := svc.security_line()) is not None:
+        say(insecure)
+    with open_session(svc.zenoh_client(args.connect, SERVICE)) as session:
         def on_phase(sample: zenoh.Sample) -> None:
             msg = decode_or_drop(sample.payload.to_bytes(), shape, PhaseAnnouncement, shared.drops)
             if msg is not None:

@@ -178,7 +178,9 @@ def run(args: ServiceArgs) -> int:
                 if isinstance(value, (int, float)) and not isinstance(value, bool):
                     board.add_scalar(f"{kind}/{name}", value, step)
 
-    with open_session(svc.zenoh_client(args.connect)) as session:
+    if (insecure := svc.security_line()) is not None:
+        say(insecure)
+    with open_session(svc.zenoh_client(args.connect, SERVICE)) as session:
         def on_report(sample: zenoh.Sample) -> None:
             msg = decode_or_drop(sample.payload.to_bytes(), shape, EpisodeReport, drops)
             if msg is None:

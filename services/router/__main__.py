@@ -6,8 +6,14 @@ liveliness token is gone, it waits (at most :data:`LEAVE_TIMEOUT_S`) for the oth
 run to leave too, then closes. That is what lets ``docker compose up`` return at the end of a run: the
 coordinator exits after the learners and actors, and the router after the coordinator.
 
-``--zenoh-config FILE`` is a Zenoh JSON5 config file applied first (TLS certificates, users and
-passwords, access control; see docs/deploy.md); the listen endpoints always come from ``--listen``.
+``--zenoh-config FILE`` is a Zenoh JSON5 config file applied first (TLS certificates and the like; see
+docs/deploy.md); the listen endpoints always come from ``--listen``.
+
+Security (docs/reliability.md): with ``--config``, the router admits only the principals of the run's
+``service.credentials`` folder (``--credentials DIR`` overrides it), each by user and password, and
+enforces the run's access-control list (:mod:`common.credentials`); a config without credentials is
+refused unless it says ``service.insecure: true``, which runs open and says so in one line. Without
+``--config`` (a bare router, e.g. for tests of the transport) it runs open, and says so too.
 """
 
 from __future__ import annotations
@@ -100,20 +106,44 @@ def main() -> int:
     p.add_argument("--config", default=None, help="the run's YAML config (needed by --until-done: its run id)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, as the services do")
+    p.add_argument("--credentials", default=None, metavar="DIR",
+                   help="the run's credentials folder (default: the config's service.credentials)")
     args = p.parse_args()
     if args.until_done and not args.config:
         p.error("--until-done needs --config (the run to wait for)")
+    if args.credentials and not args.config:
+        p.error("--credentials needs --config (the access-control list is the run's)")
     watch = None
-    if args.until_done:
+    overrides: dict[str, object] = {}
+    security = "OPEN: no --config, so no authentication and no access control; any client can join"
+    if args.config:
+        from common.credentials import CredentialsError, router_overrides
         from common.service_config import load_service_config  # the run's id: checked before listening
 
         cfg = load_service_config(args.config, args.set)
         keys = RunKeys(cfg.service.run_id)
-        watch = RunWatch(keys, RunShape(keys.run_id, 1, 1, cfg.service.limits))  # no arrays: dims do not matter
+        if args.until_done:
+            watch = RunWatch(keys, RunShape(keys.run_id, 1, 1, cfg.service.limits))  # no arrays: dims do not matter
+        credentials = args.credentials or cfg.service.credentials
+        if cfg.service.insecure:
+            security = str(cfg.service.security_line())
+        elif credentials is None:
+            print("router: service.credentials is not set: give a folder made by `arl credentials DIR` "
+                  "(--credentials DIR), or set service.insecure: true for the open mode", file=sys.stderr)
+            return 2
+        else:
+            try:
+                overrides = router_overrides(credentials, keys.run_id)
+            except CredentialsError as exc:
+                print(f"router: {exc}", file=sys.stderr)
+                return 2
+            security = f"users and passwords of {credentials}, access control for run {keys.run_id!r}"
     stop = stop_event()
-    zc = ZenohConfig(mode="router", connect=[], listen=args.listen, config_file=args.zenoh_config)
+    zc = ZenohConfig(mode="router", connect=[], listen=args.listen, config_file=args.zenoh_config,
+                     overrides=overrides)
     with open_session(zc) as session:
         print(f"router listening on {', '.join(args.listen)}", flush=True)
+        print(f"router: {security}", flush=True)
         if watch is None:
             stop.wait()
             return 0
