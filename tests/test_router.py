@@ -66,7 +66,10 @@ def _stop(proc: subprocess.Popen[str]) -> str:
 def test_router_until_done_waits_for_done_then_for_the_coordinator_then_for_the_rest() -> None:
     port = free_port()
     keys = RunKeys("router-test")
-    router = _router(port, "--until-done", "--config", str(SMOKE), "--set", f"service.run_id={keys.run_id}")
+    # Open mode: this test's one session plays the coordinator and an actor (the access-control matrix
+    # that would forbid that is tests/test_security.py's).
+    router = _router(port, "--until-done", "--config", str(SMOKE), "--set", f"service.run_id={keys.run_id}",
+                     "--set", "service.insecure=true")
     try:
         client = loopback_client_config(port)
         with open_session(client) as session:
@@ -99,7 +102,8 @@ def test_router_until_done_gives_up_waiting_for_stragglers() -> None:
 
     port = free_port()
     keys = RunKeys("router-test-2")
-    router = _router(port, "--until-done", "--config", str(SMOKE), "--set", f"service.run_id={keys.run_id}")
+    router = _router(port, "--until-done", "--config", str(SMOKE), "--set", f"service.run_id={keys.run_id}",
+                     "--set", "service.insecure=true")  # open mode, as above
     try:
         with open_session(loopback_client_config(port)) as session:
             token = session.liveliness().declare_token(keys.alive("actor", "stuck"))
@@ -129,7 +133,11 @@ def test_router_without_until_done_runs_until_sigterm_and_until_done_needs_a_con
 def test_the_services_finish_a_run_and_the_router_exits_after_them(tmp_path: Path) -> None:
     port = free_port()
     ep = f"tcp/127.0.0.1:{port}"
-    router = _router(port, "--until-done", "--config", str(SMOKE))
+    from common.credentials import make_credentials
+
+    creds = make_credentials(tmp_path / "credentials")  # secure, as compose runs it: credentials from files
+    secure = ["--set", f"service.credentials={creds}"]
+    router = _router(port, "--until-done", "--config", str(SMOKE), *secure)
     procs: dict[str, subprocess.Popen[bytes]] = {}
     try:
         time.sleep(0.5)
@@ -139,7 +147,7 @@ def test_the_services_finish_a_run_and_the_router_exits_after_them(tmp_path: Pat
             log = (tmp_path / f"{name}.log").open("wb")
             procs[name] = subprocess.Popen(
                 [sys.executable, "-m", f"services.{module}", "--config", str(SMOKE), "--connect", ep,
-                 "--run-dir", str(tmp_path / "run"), "--id", name],
+                 "--run-dir", str(tmp_path / "run"), "--id", name, *secure],
                 cwd=ROOT, env=_env(), stdout=log, stderr=subprocess.STDOUT)
         router.wait(timeout=240)
         codes = {name: p.wait(timeout=30) for name, p in procs.items()}

@@ -246,7 +246,9 @@ def test_malformed_messages_are_dropped_counted_and_crash_nothing(tmp_path: Path
     from common.messages import EpisodeReport, Status, TransitionBatch, encode
 
     cfg = yaml.safe_load(SMOKE.read_text())
-    cfg["service"].update(run_id="junk", max_message_bytes=65536)
+    # Open mode: junk comes from an unauthenticated client of the test's own router (what an actor's
+    # leaked credentials can still send is tests/test_attacks.py's).
+    cfg["service"].update(run_id="junk", max_message_bytes=65536, insecure=True)
     cfg_path = tmp_path / "config.yaml"
     cfg_path.write_text(yaml.safe_dump(cfg))
     keys = RunKeys("junk")
@@ -379,10 +381,12 @@ def test_a_router_restart_mid_run_leaves_exact_counts(tmp_path: Path) -> None:
         port = yaml.safe_load((tmp_path / "config.yaml").read_text())["service"]["router_port"]
         old = [int(line.split(":")[0]) for line in processes_of(port) if "services.router" in line]
         assert len(old) == 1
+        # The same router again (its command line: the run's config, so its credentials and access control).
+        argv = (Path("/proc") / str(old[0]) / "cmdline").read_bytes().split(b"\0")[:-1]
         os.kill(old[0], signal.SIGKILL)
         time.sleep(1.0)
-        router = subprocess.Popen([sys.executable, "-m", "services.router", "--listen", f"tcp/127.0.0.1:{port}"],
-                                  cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        router = subprocess.Popen([a.decode() for a in argv], cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL)
         out, _ = launcher.communicate(timeout=RUN_TIMEOUT_S)
     finally:
         if launcher.poll() is None:
