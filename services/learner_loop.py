@@ -46,6 +46,7 @@ from common.sac.networks import value_net_from_arrays
 from common.sac.replay import ReplayBuffer
 from common.service_config import run_shape
 from common.zenoh_session import open_session
+from services.guard import PhaseGate, SeqSeen, network_shapes, weights_fit
 from services.runtime import Every, Rate, ServiceArgs, env_dims, log, stop_event, write_json_atomic
 
 UPDATES_PER_TURN = 8
@@ -84,6 +85,10 @@ def run(args: ServiceArgs, role: str) -> int:
         say(f"resumed from {ckpt_dir}: {counters['updates']} updates, version {counters['version']}")
 
     drops = DropCounter()
+    gate = PhaseGate(drops)
+    nets = network_shapes(cfg, obs_dim, act_dim)
+    admitted: set[str] = set()  # actors named in the coordinator's credits (ever): the only ones ingested
+    replays = SeqSeen()
     inbox: queue.Queue[TransitionBatch] = queue.Queue()
     latest: dict[str, Any] = {"phase": None, "value": None, "value_version": -1}
     staleness: list[int] = []
@@ -102,14 +107,36 @@ def run(args: ServiceArgs, role: str) -> int:
                 return
             inbox.put(msg)
 
-        def on_phase(sample: zenoh.Sample) -> None:
+        def on_phase(sample: zenoh.Sample, trusted: bool = False) -> None:
             msg = decode_or_drop(sample.payload.to_bytes(), shape, PhaseAnnouncement, drops)
-            if msg is not None and (latest["phase"] is None or msg.seq > latest["phase"].seq):
-                latest["phase"] = msg
+            if msg is not None and gate.offer(msg, trusted) is not None:
+                note_phase(msg)
+
+        def note_phase(msg: PhaseAnnouncement) -> None:
+            latest["phase"] = msg
+            admitted.update(msg.credits or ())  # whom the coordinator has given credit: the actors it admitted
+
+        def confirm_phase() -> None:
+            """Ask the coordinator about announcements held by the gate (``done``, a jump in seq)."""
+            replies = []
+            for reply in session.get(keys.phase, timeout=1.0):
+                if reply.ok is not None:
+                    msg = decode_or_drop(reply.ok.payload.to_bytes(), shape, PhaseAnnouncement, drops)
+                    if msg is not None:
+                        replies.append(msg)
+            applied = gate.resolve(replies)
+            if applied is not None:
+                note_phase(applied)
 
         def on_value(sample: zenoh.Sample) -> None:
             msg = decode_or_drop(sample.payload.to_bytes(), shape, Weights, drops)
-            if msg is not None and msg.net == "value" and msg.version > latest["value_version"]:
+            if msg is None:
+                return
+            if msg.net != "value" or msg.role != "protagonist":
+                drops.add("wrong_key")
+            elif not weights_fit(msg, nets):
+                drops.add("wrong_shape")
+            elif msg.version > latest["value_version"]:
                 latest["value"], latest["value_version"] = msg, msg.version
 
         def status() -> Status:
@@ -160,7 +187,10 @@ def run(args: ServiceArgs, role: str) -> int:
         for key in [keys.phase] + ([keys.value("protagonist")] if role == "adversary" else []):
             for reply in session.get(key, timeout=1.0):
                 if reply.ok is not None:
-                    (on_phase if key == keys.phase else on_value)(reply.ok)
+                    if key == keys.phase:
+                        on_phase(reply.ok, trusted=True)  # the coordinator's queryable
+                    else:
+                        on_value(reply.ok)
         publish()
         say(f"ready: obs_dim {obs_dim}, act_dim {act_dim}, updates_per_step {sac.updates_per_step}")
 
@@ -175,6 +205,8 @@ def run(args: ServiceArgs, role: str) -> int:
         value_net = None
         value_net_version = -1
         while not stop.is_set():
+            if gate.pending():
+                confirm_phase()
             # 1-2. ingest what came, and count what it owes
             got = 0
             while True:
@@ -183,6 +215,13 @@ def run(args: ServiceArgs, role: str) -> int:
                 except queue.Empty:
                     break
                 got += 1
+                phase_now = latest["phase"]
+                if phase_now is not None and phase_now.credits is not None and batch.actor_id not in admitted:
+                    drops.add("not_admitted")  # no credit was ever given to it: not an actor of this run
+                    continue
+                if not replays.first_time(batch.actor_id, batch.seq):
+                    drops.add("duplicate")  # this very batch was ingested already (a replay)
+                    continue
                 counters["ingested"] += batch.n  # stale ones too: flow control counts them as done
                 last_ingest = time.monotonic()
                 if svc.max_staleness_versions and (

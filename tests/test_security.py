@@ -127,7 +127,7 @@ def test_credentials_are_private_files_one_per_principal(tmp_path: Path) -> None
     svc = ServiceConfig(run_id=RUN, credentials=str(creds))
     with pytest.raises(RuntimeError, match="readable by others"):
         svc.zenoh_client(None, "actor")
-    with pytest.raises(RuntimeError, match="service.credentials is not set"):
+    with pytest.raises(RuntimeError, match="service\\.credentials is not set"):
         ServiceConfig(run_id=RUN).zenoh_client(None, "actor")
 
 
@@ -183,7 +183,8 @@ def test_queries_and_liveliness_follow_the_matrix(secured: tuple[Router, Path]) 
     seen: list[str] = []
     tokens = []
     try:
-        coordinator.declare_queryable(f"{P}/weights/protagonist", lambda q: q.reply(f"{P}/weights/protagonist", b"real"))
+        coordinator.declare_queryable(f"{P}/weights/protagonist",
+                                      lambda q: q.reply(f"{P}/weights/protagonist", b"real"))
         coordinator.declare_queryable(f"{P}/phase", lambda q: q.reply(f"{P}/phase", b"real-phase"))
         # A leaked actor credential tries to answer for the coordinator, and to look like it.
         actor.declare_queryable(f"{P}/weights/protagonist", lambda q: q.reply(f"{P}/weights/protagonist", b"fake"))

@@ -48,6 +48,7 @@ from common.messages import (
 from common.sac.numpy_policy import NumpyPolicy
 from common.service_config import run_shape
 from common.zenoh_session import open_session
+from services.guard import PhaseGate, network_shapes, weights_fit
 from services.runtime import ServiceArgs, env_dims, log, stop_event
 
 SERVICE = "actor"
@@ -210,18 +211,36 @@ def run(args: ServiceArgs) -> int:
 
     if (insecure := svc.security_line()) is not None:
         say(insecure)
+    gate = PhaseGate(shared.drops)
+    nets = network_shapes(cfg, obs_dim, act_dim)
     with open_session(svc.zenoh_client(args.connect, SERVICE)) as session:
-        def on_phase(sample: zenoh.Sample) -> None:
+        def on_phase(sample: zenoh.Sample, trusted: bool = False) -> None:
             msg = decode_or_drop(sample.payload.to_bytes(), shape, PhaseAnnouncement, shared.drops)
-            if msg is not None:
+            if msg is not None and gate.offer(msg, trusted) is not None:
                 shared.on_phase(msg)
+
+        def confirm_phase() -> None:
+            """Ask the coordinator about announcements held by the gate (``done``, a jump in seq)."""
+            replies = []
+            for reply in session.get(keys.phase, timeout=1.0):
+                if reply.ok is not None:
+                    msg = decode_or_drop(reply.ok.payload.to_bytes(), shape, PhaseAnnouncement, shared.drops)
+                    if msg is not None:
+                        replies.append(msg)
+            applied = gate.resolve(replies)
+            if applied is not None:
+                shared.on_phase(applied)
 
         def on_weights(sample: zenoh.Sample) -> None:
             msg = decode_or_drop(sample.payload.to_bytes(), shape, Weights, shared.drops)
-            if msg is not None and msg.net == "policy" and str(sample.key_expr) == keys.weights(msg.role):
-                shared.slots[msg.role].offer(msg)
-            elif msg is not None:
+            if msg is None:
+                return
+            if msg.net != "policy" or str(sample.key_expr) != keys.weights(msg.role):
                 shared.drops.add("wrong_key")
+            elif not weights_fit(msg, nets):
+                shared.drops.add("wrong_shape")  # another architecture: never adopted
+            else:
+                shared.slots[msg.role].offer(msg)
 
         def status() -> Status:
             p = shared.phase
@@ -259,7 +278,10 @@ def run(args: ServiceArgs) -> int:
             for key in [keys.phase] + [keys.weights(r) for r in roles_needed]:
                 for reply in session.get(key, timeout=1.0):
                     if reply.ok is not None:
-                        (on_phase if key == keys.phase else on_weights)(reply.ok)
+                        if key == keys.phase:
+                            on_phase(reply.ok, trusted=True)  # the coordinator's queryable
+                        else:
+                            on_weights(reply.ok)
             if not _ready(shared, roles_needed):
                 stop.wait(0.2)
         say(f"ready: phase {shared.phase.phase if shared.phase else None}, versions "
@@ -428,6 +450,8 @@ def run(args: ServiceArgs) -> int:
         for t in threads:
             while t.is_alive():
                 t.join(0.2)
+                if gate.pending():
+                    confirm_phase()
                 if stop.is_set():
                     with shared.lock:
                         shared.lock.notify_all()

@@ -64,6 +64,7 @@ from common.messages import (
 from common.service_config import run_shape
 from common.zenoh_session import open_session
 from services.coordinator.evaluation import EVALUATION, EvalRound
+from services.guard import network_shapes, weights_fit
 from services.runtime import Every, ServiceArgs, env_dims, log, stop_event, write_json_atomic
 
 SERVICE = "coordinator"
@@ -134,6 +135,7 @@ def run(args: ServiceArgs) -> int:
                 "number": active.number, "iteration": active.iteration, "final": active.final}}}, indent=None)
 
     drops = DropCounter()
+    nets = network_shapes(cfg, obs_dim, act_dim)
     reports: queue.Queue[EpisodeReport] = queue.Queue()
     membership: queue.Queue[tuple[zenoh.SampleKind, str]] = queue.Queue()
     learner_status: dict[str, Status] = {}  # written by a subscriber thread: iterate over list() copies
@@ -203,6 +205,9 @@ def run(args: ServiceArgs) -> int:
             key = keys.weights(msg.role) if msg.net == "policy" else keys.value(msg.role)
             if key != str(sample.key_expr):
                 drops.add("wrong_key")
+                return
+            if not weights_fit(msg, nets):
+                drops.add("wrong_shape")  # another architecture: never cached, never served
                 return
             held = weights.get(key)
             if held is None or msg.version > held[0]:
@@ -372,8 +377,18 @@ def run(args: ServiceArgs) -> int:
                     r = reports.get_nowait()
                 except queue.Empty:
                     return changed
+                if r.actor_id not in credits and r.actor_id not in gone:
+                    drops.add("not_admitted")  # no actor of this run (never seen alive): nothing it says counts
+                    continue
                 if (r.actor_id, r.episode_id) in seen:
                     totals["duplicates"] += 1
+                    continue
+                if r.is_eval and active is not None and r.start_index not in active.owed.get(r.actor_id, ()):
+                    drops.add("not_owed")  # an evaluation start this actor was not given
+                    continue
+                if (not r.is_eval and not svc.free_running and not clock.done and r.iteration == clock.iteration
+                        and r.phase == clock.phase and outstanding(r.actor_id) == 0):
+                    drops.add("no_ticket")  # the phase's episodes count only against tickets given to that actor
                     continue
                 seen.add((r.actor_id, r.episode_id))
                 last_report_steps[r.actor_id] = max(last_report_steps.get(r.actor_id, 0), r.actor_steps)

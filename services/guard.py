@@ -1,0 +1,140 @@
+"""What the services check themselves, beyond the router's access control (an actor's credentials leak).
+
+Torch-free (the actor imports it). docs/reliability.md lists the checks; each rejection is counted under
+its reason in the service's ``status.dropped`` (docs/protocol.md section 7):
+
+- :func:`network_shapes` / :func:`weights_fit`: weights whose tensor names or shapes differ from the run's
+  networks are dropped (``wrong_shape``) by every receiver, before anything adopts or caches them;
+- :class:`PhaseGate`: which phase announcements a service believes. ``done`` (which makes a service
+  exit) and a ``seq`` more than :data:`MAX_SEQ_JUMP` ahead of the one applied (which would make the real
+  announcements look old from then on) are believed only once the coordinator's phase queryable confirms
+  them; announcements until then are held (``unconfirmed_done`` / ``seq_jump`` when not confirmed);
+- :class:`SeqSeen`: a transitions batch whose ``(actor, seq)`` was already ingested is dropped
+  (``duplicate``): a replay does not train twice.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any, Final
+
+from common.messages import DropCounter, PhaseAnnouncement, Weights
+
+MAX_SEQ_JUMP: Final = 10_000
+"""Largest ``seq`` step ahead believed without asking the coordinator (~15 min of 10 Hz heartbeats)."""
+MAX_SUSPECTS: Final = 64
+"""Announcements held for confirmation at once; more are dropped at once (``seq_jump``)."""
+
+
+def mlp_shapes(dims: Sequence[int]) -> dict[str, tuple[int, ...]]:
+    """Array names and shapes of an exported MLP ``[in, hidden..., out]`` (common/sac/networks.py)."""
+    shapes: dict[str, tuple[int, ...]] = {}
+    for i in range(len(dims) - 1):
+        shapes[f"weights.{i}"] = (int(dims[i]), int(dims[i + 1]))
+        shapes[f"biases.{i}"] = (int(dims[i + 1]),)
+    return shapes
+
+
+def network_shapes(cfg: Any, obs_dim: int, act_dim: int) -> dict[tuple[str, str], dict[str, tuple[int, ...]]]:
+    """``(role, net) -> {name: shape}`` of the run's networks: policies ``[obs, hidden..., 2 act]`` and
+    the protagonist's ``V_P`` ``[obs, hidden..., 1]``, from the run's config."""
+    out = {}
+    for role, sac in (("protagonist", cfg.protagonist), ("adversary", cfg.adversary)):
+        out[(role, "policy")] = mlp_shapes([obs_dim, *sac.hidden, 2 * act_dim])
+        out[(role, "value")] = mlp_shapes([obs_dim, *sac.hidden, 1])
+    return out
+
+
+def weights_fit(msg: Weights, expected: Mapping[tuple[str, str], Mapping[str, tuple[int, ...]]]) -> bool:
+    """Whether ``msg`` holds exactly the arrays (names and shapes) of the run's ``(role, net)``."""
+    want = expected.get((msg.role, msg.net))
+    if want is None or set(msg.tensors) != set(want):
+        return False
+    return all(tuple(msg.tensors[name].shape) == tuple(shape) for name, shape in want.items())
+
+
+class PhaseGate:
+    """The phase announcement a service goes by, and the ones waiting for the coordinator's word.
+
+    :meth:`offer` an announcement from the subscriber: it returns it when it is to be applied now (the
+    next one, by ``seq``), or None (old, or held as suspect). The service's loop, when :meth:`pending`,
+    asks the coordinator's phase queryable (``get``) and passes the replies to :meth:`resolve`: they are
+    believed (the queryable is the coordinator's alone under access control), and a held announcement
+    that they do not confirm is dropped and counted.
+    """
+
+    def __init__(self, drops: DropCounter) -> None:
+        self.drops = drops
+        self.lock = threading.Lock()
+        self.current: PhaseAnnouncement | None = None
+        self.suspects: list[PhaseAnnouncement] = []
+
+    def offer(self, msg: PhaseAnnouncement, trusted: bool = False) -> PhaseAnnouncement | None:
+        with self.lock:
+            cur = self.current
+            if cur is not None and msg.seq <= cur.seq:
+                return None  # older than what is applied (a lost race or a repeat): ignored, as always
+            if not trusted and (cur is None or msg.phase == "done" or msg.seq - cur.seq > MAX_SEQ_JUMP):
+                if len(self.suspects) >= MAX_SUSPECTS:
+                    self.drops.add(_reason(msg))
+                else:
+                    self.suspects.append(msg)
+                return None
+            self.current = msg
+            return msg
+
+    def pending(self) -> bool:
+        with self.lock:
+            return bool(self.suspects)
+
+    def resolve(self, replies: Iterable[PhaseAnnouncement]) -> PhaseAnnouncement | None:
+        """Apply the newest of the coordinator's ``replies`` (trusted), then what was held: one it
+        confirms (``seq`` at most its own; a ``done`` only by a ``done``) or supersedes is settled, one
+        that came after it is applied as usual, anything else (a ``done`` or a jump it does not confirm)
+        is dropped and counted. No reply (no coordinator yet): held for the next try. Returns the
+        announcement now applied when it changed, else None."""
+        with self.lock:
+            suspects, self.suspects = self.suspects, []
+        best = max(replies, key=lambda m: m.seq, default=None)
+        if best is None:
+            with self.lock:
+                self.suspects = (suspects + self.suspects)[-MAX_SUSPECTS:]
+            return None
+        before = self.current
+        self.offer(best, trusted=True)
+        for s in sorted(suspects, key=lambda m: m.seq):
+            if s.seq <= best.seq and (s.phase != "done" or best.phase == "done"):
+                continue
+            if s.phase == "done" or s.seq - _seq(self.current) > MAX_SEQ_JUMP:
+                self.drops.add(_reason(s))
+                continue
+            self.offer(s)
+        return self.current if self.current is not before else None
+
+    @property
+    def phase(self) -> str | None:
+        cur = self.current
+        return cur.phase if cur is not None else None
+
+
+def _seq(msg: PhaseAnnouncement | None) -> int:
+    return -1 if msg is None else msg.seq
+
+
+def _reason(msg: PhaseAnnouncement) -> str:
+    return "unconfirmed_done" if msg.phase == "done" else "seq_jump"
+
+
+class SeqSeen:
+    """Transitions batches already ingested, by ``(actor_id, seq)`` (the role is the learner's own)."""
+
+    def __init__(self) -> None:
+        self.seen: dict[str, set[int]] = {}
+
+    def first_time(self, actor_id: str, seq: int) -> bool:
+        seen = self.seen.setdefault(actor_id, set())
+        if seq in seen:
+            return False
+        seen.add(seq)
+        return True
