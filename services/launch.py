@@ -127,6 +127,8 @@ def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: st
     resolved.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
     say = (lambda text: None) if quiet else (lambda text: print(text, flush=True))
 
+    if (insecure := svc.security_line()) is not None:
+        print(f"arl run: {insecure}", file=sys.stderr, flush=True)  # even with --quiet
     children: list[Child] = []
     router = _start("router", "services.router", ["--listen", ep, "--config", str(resolved)], logs)
     interrupted = False
@@ -152,8 +154,6 @@ def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: st
         say(f"arl run: {len(children)} services on {ep}, run id {svc.run_id!r}, files in {run_dir}")
         coordinator = next(c for c in children if c.name == "coordinator")
         reported: set[str] = set()
-        if (insecure := svc.security_line()) is not None:
-            say(f"arl run: {insecure}")
         with open_session(svc.zenoh_client([ep], "observer")) as session:
             keys = RunKeys(svc.run_id)
             last_line = 0.0

@@ -1,0 +1,235 @@
+"""The attacks of issue #10 against a running ``arl run`` (real processes, real Zenoh on 127.0.0.1).
+
+Two layers, each tested on its own:
+
+- **secure by default**: with an actor's credentials (leaked), fake weights, a fake ``done`` and another
+  role's keys are refused by the router; nothing is adopted, nobody exits, the run completes exactly;
+- **defence in depth**: in an ``insecure`` run (so every message reaches the services, as it would with
+  a router misconfigured), the services themselves reject weights of another architecture, a fake
+  ``done`` or seq jump, episode reports from an actor never admitted or without a ticket, transitions
+  from an actor never admitted and replayed batches; each rejection is counted by reason in the
+  services' status, and the run completes with exact counts.
+
+Every loop here is bounded; every session is closed; processes are stopped by PID only.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+import zenoh
+
+from common.keys import RunKeys
+from common.messages import EpisodeReport, PhaseAnnouncement, TransitionBatch, Weights, encode
+from common.service_config import ServiceConfig
+from common.zenoh_session import loopback_client_config, open_session
+from services.guard import mlp_shapes
+from services.launch import query_status
+from tests.test_service import ROOT, SMOKE, _env, check_complete_run
+
+BLOCK = zenoh.CongestionControl.BLOCK
+HUGE = 10**12
+# Long enough to attack it mid-run (~5 iterations a second here), short enough for CI: 40 iterations of 4 + 4.
+RUN_ARGS = ["arl.iterations=40", "service.actors=2"]
+
+
+def _launch(out: Path, *overrides: str) -> subprocess.Popen[str]:
+    args = [sys.executable, "-m", "common.cli", "run", str(SMOKE), "--out", str(out), "--quiet"]
+    for item in [*RUN_ARGS, *overrides]:
+        args += ["--set", item]
+    return subprocess.Popen(args, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def _wait_counting(out: Path, launcher: subprocess.Popen[str], at_least: int = 2, timeout_s: float = 90) -> None:
+    state = out / "coordinator_state.json"
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        assert launcher.poll() is None, launcher.communicate()[0]
+        if state.is_file() and json.loads(state.read_text())["totals"]["counted"] >= at_least:
+            return
+        time.sleep(0.05)
+    raise AssertionError("the run did not start counting")
+
+
+def _finish(out: Path, launcher: subprocess.Popen[str]) -> subprocess.CompletedProcess[str]:
+    try:
+        text, _ = launcher.communicate(timeout=150)
+    finally:
+        if launcher.poll() is None:
+            launcher.send_signal(signal.SIGINT)
+            launcher.wait(timeout=30)
+    return subprocess.CompletedProcess(launcher.args, launcher.returncode, text, "")
+
+
+def _cfg(out: Path) -> dict[str, Any]:
+    return yaml.safe_load((out / "config.yaml").read_text())
+
+
+def _statuses(session: zenoh.Session, keys: RunKeys) -> dict[str, Any]:
+    return {st.process_id: st for st in query_status(session, keys, timeout_s=1.0)}
+
+
+def _weights(keys: RunKeys, role: str, version: int, obs_dim: int = 2, act_dim: int = 2) -> bytes:
+    shapes = mlp_shapes([obs_dim, 64, 64, 2 * act_dim])  # smoke.yaml: hidden [64, 64]
+    tensors = {name: np.full(shape, 0.5, np.float32) for name, shape in shapes.items()}
+    return encode(Weights(run_id=keys.run_id, role=role, net="policy", version=version,  # type: ignore[arg-type]
+                          tensors=tensors, meta={}))
+
+
+def _done(keys: RunKeys, seq: int) -> bytes:
+    return encode(PhaseAnnouncement(
+        run_id=keys.run_id, seq=seq, iteration=39, iterations=40, phase="done", quota=0, counted=0,
+        adversary_version=0, protagonist_version=0, value_version=0, credits=None, tickets=None,
+        eval_round=0, eval_version=0, eval_starts=None))
+
+
+def _report(keys: RunKeys, actor_id: str, episode_id: int, iteration: int, phase: str) -> bytes:
+    return encode(EpisodeReport(
+        run_id=keys.run_id, actor_id=actor_id, episode_id=episode_id, iteration=iteration, phase=phase,  # type: ignore[arg-type]
+        is_eval=False, start="train", start_index=-1, protagonist_return=99.0, adversary_return=0.0, success=True,
+        terminated=True, adversary_steps=1, protagonist_steps=1, adversary_version=0, protagonist_version=0,
+        actor_steps=2))
+
+
+def _batch(keys: RunKeys, actor_id: str, seq: int) -> bytes:
+    n = 8
+    return encode(TransitionBatch(
+        run_id=keys.run_id, role="protagonist", actor_id=actor_id, seq=seq, iteration=0, phase="protagonist",
+        episode_ids=np.zeros(n, np.int64), policy_versions=np.zeros(n, np.int64),
+        obs=np.zeros((n, 2), np.float32), actions=np.zeros((n, 2), np.float32), rewards=np.full(n, 50.0, np.float32),
+        next_obs=np.zeros((n, 2), np.float32), terminated=np.ones(n, bool), truncated=np.zeros(n, bool)))
+
+
+def _all_alive(session: zenoh.Session, keys: RunKeys) -> set[str]:
+    return set(_statuses(session, keys))
+
+
+EVERYONE = {"coordinator", "learner_protagonist", "learner_adversary", "actor-0", "actor-1"}
+
+
+@pytest.mark.slow
+def test_an_actors_leaked_credentials_cannot_take_a_secure_run_over(tmp_path: Path) -> None:
+    launcher = _launch(tmp_path)
+    _wait_counting(tmp_path, launcher)
+    cfg = _cfg(tmp_path)
+    keys = RunKeys(cfg["service"]["run_id"])
+    port = cfg["service"]["router_port"]
+    svc = ServiceConfig(run_id=keys.run_id, credentials=cfg["service"]["credentials"])
+    with open_session(svc.zenoh_client([f"tcp/127.0.0.1:{port}"], "actor")) as thief, \
+            open_session(svc.zenoh_client([f"tcp/127.0.0.1:{port}"], "observer")) as observer:
+        time.sleep(0.5)
+        for _ in range(5):  # (1) fake weights with a high version, (2) another architecture, (3) done
+            thief.put(keys.weights("protagonist"), _weights(keys, "protagonist", HUGE), congestion_control=BLOCK)
+            thief.put(keys.weights("adversary"), _weights(keys, "adversary", HUGE, obs_dim=5),
+                      congestion_control=BLOCK)
+            thief.put(keys.value("protagonist"), _weights(keys, "protagonist", HUGE), congestion_control=BLOCK)
+            thief.put(keys.phase, _done(keys, HUGE), congestion_control=BLOCK)
+            time.sleep(0.1)
+        # The thief may still read what actors read, but not what the coordinator holds for itself.
+        assert [r for r in thief.get(keys.status_sub(), timeout=1.0) if r.ok is not None] == []
+        time.sleep(1.0)
+        st = _statuses(observer, keys)
+        assert set(st) >= EVERYONE, sorted(st)  # nobody exited
+        for actor in ("actor-0", "actor-1"):
+            assert st[actor].counters["protagonist_version"] < HUGE
+            assert st[actor].counters["adversary_version"] < HUGE
+        versions = st["coordinator"].info["versions"]
+        assert max(versions.values()) < HUGE, versions  # nothing fake cached
+    proc = _finish(tmp_path, launcher)
+    check_complete_run(tmp_path, proc)
+    assert "INSECURE" not in proc.stdout
+
+
+@pytest.mark.slow
+def test_the_services_reject_what_the_router_would_have_refused(tmp_path: Path) -> None:
+    launcher = _launch(tmp_path, "service.insecure=true")
+    _wait_counting(tmp_path, launcher)
+    cfg = _cfg(tmp_path)
+    keys = RunKeys(cfg["service"]["run_id"])
+    port = cfg["service"]["router_port"]
+    captured: list[bytes] = []
+    with open_session(loopback_client_config(port)) as mallory:
+        sub = mallory.declare_subscriber(keys.transitions_sub("protagonist"),
+                                         lambda s: captured.append(s.payload.to_bytes()))
+        deadline = time.monotonic() + 60
+        while not captured and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert captured, "no protagonist batch seen to replay"
+        sub.undeclare()
+        state = json.loads((tmp_path / "coordinator_state.json").read_text())
+        it, ph = state["clock"]["iteration"], state["clock"]["phase"]
+        for i in range(3):
+            # (2) another architecture, at a version above anything real
+            mallory.put(keys.weights("protagonist"), _weights(keys, "protagonist", HUGE, obs_dim=5),
+                        congestion_control=BLOCK)
+            # (3) done, with a huge seq and with a plausible one
+            mallory.put(keys.phase, _done(keys, HUGE), congestion_control=BLOCK)
+            # (5) reports from an actor never admitted
+            mallory.put(keys.episodes("mallory"), _report(keys, "mallory", 10**9 + i, it, ph), congestion_control=BLOCK)
+            # (6) transitions from an actor never admitted, and a replay of a real batch
+            mallory.put(keys.transitions("protagonist", "mallory"), _batch(keys, "mallory", i),
+                        congestion_control=BLOCK)
+            mallory.put(keys.transitions("protagonist", _actor_of(keys, captured[0])), captured[0],
+                        congestion_control=BLOCK)
+            time.sleep(0.1)
+        want = {"coordinator": {"wrong_shape", "not_admitted"},
+                "learner_protagonist": {"unconfirmed_done", "not_admitted", "duplicate"},
+                "learner_adversary": {"unconfirmed_done"},
+                "actor-0": {"wrong_shape", "unconfirmed_done"}, "actor-1": {"wrong_shape", "unconfirmed_done"}}
+        seen: dict[str, set[str]] = {}
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            st = _statuses(mallory, keys)
+            seen = {pid: set(s.dropped) for pid, s in st.items()}
+            if all(want[p] <= seen.get(p, set()) for p in want):
+                break
+            time.sleep(0.2)
+        assert all(want[p] <= seen.get(p, set()) for p in want), seen
+        assert set(_statuses(mallory, keys)) >= EVERYONE  # nobody exited
+    proc = _finish(tmp_path, launcher)
+    check_complete_run(tmp_path, proc)  # exact counts: nothing fake counted, every real episode counted
+    assert "INSECURE" in proc.stdout  # the open mode says so
+    for name in ("actor-0", "coordinator", "learner_protagonist", "router"):
+        assert "INSECURE" in (tmp_path / "logs" / f"{name}.log").read_text(), name
+    episodes = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert not [m for m in episodes if m["kind"] == "episode" and m["actor_id"] == "mallory"]
+
+
+def _actor_of(keys: RunKeys, data: bytes) -> str:
+    from common.messages import RunShape, decode_as
+
+    return decode_as(data, RunShape(keys.run_id, 2, 2), TransitionBatch).actor_id
+
+
+def test_a_done_or_seq_jump_is_believed_only_when_the_coordinator_confirms_it() -> None:
+    from common.messages import DropCounter
+    from services.guard import MAX_SEQ_JUMP, PhaseGate
+
+    def ann(seq: int, phase: str = "adversary") -> PhaseAnnouncement:
+        return PhaseAnnouncement(
+            run_id="r", seq=seq, iteration=0, iterations=1, phase=phase, quota=1, counted=0,  # type: ignore[arg-type]
+            adversary_version=0, protagonist_version=0, value_version=0, credits=None, tickets=None,
+            eval_round=0, eval_version=0, eval_starts=None)
+
+    drops = DropCounter()
+    gate = PhaseGate(drops)
+    assert gate.offer(ann(0), trusted=True) is not None
+    assert gate.offer(ann(1)) is not None  # the next one: applied at once
+    assert gate.offer(ann(HUGE, "done")) is None and gate.offer(ann(2, "done")) is None  # held
+    assert gate.offer(ann(3 + MAX_SEQ_JUMP)) is None  # held
+    assert gate.pending()
+    applied = gate.resolve([ann(2)])  # the coordinator says: seq 2, adversary
+    assert applied is not None and applied.seq == 2 and gate.phase == "adversary"
+    assert drops.snapshot() == {"unconfirmed_done": 2, "seq_jump": 1}
+    assert gate.offer(ann(3, "done")) is None
+    assert gate.resolve([]) is None and gate.pending()  # no answer yet: asked again later
+    assert gate.resolve([ann(3, "done")]) is not None and gate.phase == "done"  # the real end
