@@ -9,6 +9,14 @@
 # exits and `up` returns; the run's files (metrics, checkpoints, evaluations, figures, summary.json) are in
 # the named volume `runs`, under runs/<service.run_id>/ (see docs/deploy.md to copy them out).
 #
+# Secure by default: every process authenticates to the router as its role, and the router enforces the
+# run's access-control list (docs/reliability.md). The credentials are files mounted read-only from
+# ARL_CREDENTIALS_DIR (default deploy/credentials), made once by (docs/deploy.md):
+#
+#   docker run --rm --user 0 -v "$PWD/deploy/credentials:/out" arl-actor:latest arl credentials /out --owner 10001
+#
+# ARL_ARGS="--set service.insecure=true" runs open instead (no authentication, no access control).
+#
 # Settings (environment variables, or a deploy/.env file: compose reads it beside this file):
 #   ARL_CONFIG        the run's config, a path inside the images (default configs/maze.yaml; every
 #                     file of configs/ is in the images)
@@ -18,6 +26,8 @@
 #   ARL_ROUTER_PORT   host port the router is published on (default 7447)
 #   ARL_ROUTER_ARGS   more arguments for the router only, e.g. "--zenoh-config /etc/arl/zenoh/router.json5"
 #   ARL_ZENOH_PROTOCOL  tcp (default) or tls: how the services reach the router (TLS: docs/deploy.md)
+#   ARL_CREDENTIALS_DIR the folder of credentials (default ./credentials, i.e. deploy/credentials),
+#                     mounted read-only at /etc/arl/credentials in every service
 #   ARL_ACTOR_IMAGE   image of the actors and the router (default arl-actor:latest)
 #   ARL_LEARNER_IMAGE image of the learners and the coordinator (default arl-learner:latest)
 #   TORCH_INDEX_URL   build argument: a pip index to take torch from (e.g. your CPU-only wheel index)
@@ -47,6 +57,8 @@ x-learner-image: &learner-image
 # busy host may take longer than 10 s to start the router.
 x-service: &service
   init: true
+  volumes:
+    - &credentials ${ARL_CREDENTIALS_DIR:-./credentials}:/etc/arl/credentials:ro
   restart: on-failure
   depends_on:
     - router
@@ -61,7 +73,8 @@ services:
     depends_on: []
     command: >-
       python -m services.router --listen ${ARL_ZENOH_PROTOCOL:-tcp}/0.0.0.0:7447 --until-done
-      --config ${ARL_CONFIG:-configs/maze.yaml} ${ARL_ARGS:-} ${ARL_ROUTER_ARGS:-}
+      --config ${ARL_CONFIG:-configs/maze.yaml} --set service.credentials=/etc/arl/credentials
+      ${ARL_ARGS:-} ${ARL_ROUTER_ARGS:-}
     ports:
       # mode: host (swarm): published on the node that runs the router, without the routing mesh; clients
       # keep one long TCP connection to the router anyway.
@@ -82,8 +95,9 @@ services:
     command: >-
       python -m services.coordinator --config ${ARL_CONFIG:-configs/maze.yaml} --id coordinator
       --connect ${ARL_ZENOH_PROTOCOL:-tcp}/router:7447 --set service.zenoh.connect_timeout_ms=60000
-      ${ARL_ARGS:-}
+      --set service.credentials=/etc/arl/credentials ${ARL_ARGS:-}
     volumes:
+      - *credentials
       - runs:/app/runs
 
   learner_protagonist:
@@ -91,8 +105,9 @@ services:
     command: >-
       python -m services.learner_protagonist --config ${ARL_CONFIG:-configs/maze.yaml} --id learner_protagonist
       --connect ${ARL_ZENOH_PROTOCOL:-tcp}/router:7447 --set service.zenoh.connect_timeout_ms=60000
-      ${ARL_ARGS:-}
+      --set service.credentials=/etc/arl/credentials ${ARL_ARGS:-}
     volumes:
+      - *credentials
       - runs:/app/runs
 
   learner_adversary:
@@ -100,8 +115,9 @@ services:
     command: >-
       python -m services.learner_adversary --config ${ARL_CONFIG:-configs/maze.yaml} --id learner_adversary
       --connect ${ARL_ZENOH_PROTOCOL:-tcp}/router:7447 --set service.zenoh.connect_timeout_ms=60000
-      ${ARL_ARGS:-}
+      --set service.credentials=/etc/arl/credentials ${ARL_ARGS:-}
     volumes:
+      - *credentials
       - runs:/app/runs
 
   actor:
@@ -110,7 +126,7 @@ services:
     command: >-
       python -m services.actor --config ${ARL_CONFIG:-configs/maze.yaml}
       --connect ${ARL_ZENOH_PROTOCOL:-tcp}/router:7447 --set service.zenoh.connect_timeout_ms=60000
-      ${ARL_ARGS:-}
+      --set service.credentials=/etc/arl/credentials ${ARL_ARGS:-}
     deploy:
       replicas: ${ARL_ACTORS:-2}
       restart_policy:

@@ -29,6 +29,7 @@ from typing import Any
 import pytest
 import yaml
 
+from common.credentials import client_overrides
 from common.keys import RunKeys
 from common.service_config import load_service_config
 from common.zenoh_session import ZenohConfig, endpoint, open_session
@@ -125,15 +126,25 @@ def _compose_env(settings: dict[str, str]) -> dict[str, str]:
     return env
 
 
+def make_credentials_dir(folder: Path) -> Path:
+    """The credentials of a compose run, made by the one command docs/deploy.md gives (files 0600, owned
+    by the images' user, uid 10001)."""
+    _run(["docker", "run", "--rm", "--network", "none", "--user", "0", "-v", f"{folder}:/out", ACTOR_IMAGE,
+          "arl", "credentials", "/out", "--owner", "10001"], timeout=120)
+    return folder
+
+
 class Project:
     """One compose project of the test: its name, settings, and everything needed to clean it up."""
 
-    def __init__(self, config: str, overrides: list[str], actors: int) -> None:
+    def __init__(self, config: str, overrides: list[str], actors: int, credentials: Path) -> None:
         self.name = f"arltest{os.getpid()}{uuid.uuid4().hex[:6]}"
         self.port = free_port()
         self.config, self.overrides, self.actors = config, overrides, actors
+        self.credentials = credentials
         self.env = _compose_env({"ARL_CONFIG": config, "ARL_ROUTER_PORT": str(self.port),
-                                 "ARL_ARGS": " ".join(f"--set {o}" for o in overrides)})
+                                 "ARL_ARGS": " ".join(f"--set {o}" for o in overrides),
+                                 "ARL_CREDENTIALS_DIR": str(credentials)})
         self.extra_containers: list[str] = []
         self.extra_networks: list[str] = []
 
@@ -193,9 +204,10 @@ class Project:
 
 
 @pytest.fixture
-def project(request: pytest.FixtureRequest) -> Iterator[Project]:
+def project(request: pytest.FixtureRequest, images: dict[str, float],
+            tmp_path_factory: pytest.TempPathFactory) -> Iterator[Project]:
     config, overrides, actors = request.param
-    p = Project(config, overrides, actors)
+    p = Project(config, overrides, actors, make_credentials_dir(tmp_path_factory.mktemp("credentials")))
     try:
         yield p
     finally:
@@ -280,11 +292,17 @@ def _external_actor(project: Project, actor_id: str) -> str:
     project.extra_networks.append(network)
     name = f"{project.name}-{actor_id}"
     project.extra_containers.append(name)
+    # It needs only the actor's password (never the router's dictionary): a folder with that one file.
+    own = project.credentials.parent / f"{project.name}-actor-credentials"
+    own.mkdir(mode=0o700)
+    shutil.copy2(project.credentials / "actor.password", own / "actor.password")
+    os.chown(own, 10001, -1)
+    os.chown(own / "actor.password", 10001, -1)
     args = ["docker", "run", "-d", "--init", "--name", name, "--network", network,
-            "--add-host", "host.docker.internal:host-gateway", ACTOR_IMAGE,
+            "--add-host", "host.docker.internal:host-gateway", "-v", f"{own}:/etc/arl/credentials:ro", ACTOR_IMAGE,
             "python", "-m", "services.actor", "--config", project.config,
             "--connect", endpoint("host.docker.internal", project.port), "--id", actor_id,
-            "--set", "service.zenoh.connect_timeout_ms=10000"]
+            "--set", "service.zenoh.connect_timeout_ms=10000", "--set", "service.credentials=/etc/arl/credentials"]
     for o in project.overrides:
         args += ["--set", o]
     _run(args, timeout=60)
@@ -303,7 +321,8 @@ def test_an_actor_from_another_network_joins_a_compose_run_counts_and_leaves_mid
     t0 = time.monotonic()
     project.compose("up", "-d", "--no-build", "--scale", f"actor={project.actors}", timeout=120)
     keys = RunKeys(project.resolved().service.run_id)
-    client = ZenohConfig(mode="client", connect=[endpoint("127.0.0.1", project.port)], connect_timeout_ms=5000)
+    client = ZenohConfig(mode="client", connect=[endpoint("127.0.0.1", project.port)], connect_timeout_ms=5000,
+                         overrides=client_overrides(project.credentials, "observer"))  # read-only, as `arl status`
     ext_id = "actor-elsewhere"
     deadline = time.monotonic() + RUN_TIMEOUT_S
     # The test asks the run where it stands through the published port, like `arl status` elsewhere.
@@ -413,7 +432,8 @@ def test_docker_stack_deploy_runs_the_same_compose_file_to_completion(images: di
     joined = info[0] == "inactive"
     stack = f"arlswarm{os.getpid()}{uuid.uuid4().hex[:6]}"
     actors = 3
-    env = _compose_env({"ARL_CONFIG": SMOKE, "ARL_ROUTER_PORT": str(free_port()), "ARL_ACTORS": str(actors)})
+    env = _compose_env({"ARL_CONFIG": SMOKE, "ARL_ROUTER_PORT": str(free_port()), "ARL_ACTORS": str(actors),
+                        "ARL_CREDENTIALS_DIR": str(make_credentials_dir(tmp_path / "credentials"))})
     t0 = time.monotonic()
     if joined:
         _run(["docker", "swarm", "init", "--advertise-addr", "127.0.0.1"], timeout=120)

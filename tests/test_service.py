@@ -21,6 +21,7 @@ import yaml
 import zenoh
 
 from common.keys import RunKeys
+from common.service_config import load_service_config
 from common.zenoh_session import loopback_client_config, open_session
 from services.launch import query_status
 
@@ -206,7 +207,8 @@ def test_an_actor_killed_mid_run_leaves_the_run_going_with_exact_counts(tmp_path
             time.sleep(0.1)
         cfg = yaml.safe_load((tmp_path / "config.yaml").read_text())
         keys = RunKeys(cfg["service"]["run_id"])
-        with open_session(loopback_client_config(cfg["service"]["router_port"])) as session:
+        observer = load_service_config(tmp_path / "config.yaml").service.zenoh_client(None, "observer")
+        with open_session(observer) as session:  # the run is secure: read-only, as `arl status`
             while killed is None and time.monotonic() < deadline:
                 for st in query_status(session, keys, "actor", timeout_s=0.5):
                     if st.process_id == "actor-1" and st.counters["steps"] > 20:
