@@ -8,7 +8,9 @@ expected matrix is written out here (docs/reliability.md has the same table), no
 
 from __future__ import annotations
 
+import json
 import os
+import shutil
 import signal
 import stat
 import subprocess
@@ -224,3 +226,81 @@ def test_the_router_refuses_a_secure_config_without_credentials_and_says_when_it
             pass
     finally:
         router.stop()
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl command to make certificates")
+def test_tls_and_mutual_tls_work_together_with_the_credentials(tmp_path: Path) -> None:
+    """The router's TLS (and mTLS) config file plus the run's credentials: a TLS client with the right
+    password connects and is subject to the access-control list; one without a password, or without a
+    client certificate under mTLS, is refused."""
+    certs = tmp_path / "certs"
+    certs.mkdir()
+
+    def openssl(*args: str) -> None:
+        subprocess.run(["openssl", *args], check=True, capture_output=True, timeout=60)
+
+    openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(certs / "ca.key"), "-out",
+            str(certs / "ca.crt"), "-days", "2", "-subj", "/CN=arl test CA",
+            "-addext", "basicConstraints=critical,CA:TRUE", "-addext", "keyUsage=critical,keyCertSign,cRLSign")
+    for name, ext in (("router", "subjectAltName=DNS:localhost,IP:127.0.0.1\nextendedKeyUsage=serverAuth\n"),
+                      ("client", "extendedKeyUsage=clientAuth\n")):
+        openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", str(certs / f"{name}.key"), "-out",
+                str(certs / f"{name}.csr"), "-subj", f"/CN={name}")
+        (certs / f"{name}.cnf").write_text(ext + "basicConstraints=CA:FALSE\n")
+        openssl("x509", "-req", "-in", str(certs / f"{name}.csr"), "-CA", str(certs / "ca.crt"), "-CAkey",
+                str(certs / "ca.key"), "-CAcreateserial", "-out", str(certs / f"{name}.crt"), "-days", "2",
+                "-extfile", str(certs / f"{name}.cnf"))
+    creds = make_credentials(tmp_path / "credentials")
+    for mtls in (False, True):
+        router_file = tmp_path / f"router-{mtls}.json5"
+        router_file.write_text(json.dumps({"transport": {"link": {"tls": {
+            "listen_private_key": str(certs / "router.key"), "listen_certificate": str(certs / "router.crt"),
+            "root_ca_certificate": str(certs / "ca.crt"), "enable_mtls": mtls}}}}))
+        client_tls: dict[str, object] = {"root_ca_certificate": str(certs / "ca.crt"), "enable_mtls": mtls}
+        if mtls:
+            client_tls.update(connect_private_key=str(certs / "client.key"),
+                              connect_certificate=str(certs / "client.crt"))
+        client_file = tmp_path / f"client-{mtls}.json5"
+        client_file.write_text(json.dumps({"transport": {"link": {"tls": client_tls}}}))
+        bare_file = tmp_path / f"bare-{mtls}.json5"  # the CA only: no client certificate
+        bare_file.write_text(json.dumps({"transport": {"link": {"tls": {"root_ca_certificate": str(certs / "ca.crt"),
+                                                                         "enable_mtls": mtls}}}}))
+        port = free_port()
+        cfg = _config(tmp_path, credentials=str(creds))
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "services.router", "--listen", f"tls/127.0.0.1:{port}", "--config", str(cfg),
+             "--zenoh-config", str(router_file)],
+            cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        try:
+            assert proc.stdout is not None
+            assert proc.stdout.readline().startswith("router listening on tls/"), proc.stdout.read()
+            ep = [f"tls/127.0.0.1:{port}"]
+
+            def service(config_file: Path, principal: str | None, **kw: object) -> ServiceConfig:
+                svc = ServiceConfig(run_id=RUN, credentials=str(creds), **kw)  # type: ignore[arg-type]
+                svc.zenoh.config_file = str(config_file)
+                svc.zenoh.connect_timeout_ms = 3000
+                return svc
+
+            got: list[bytes] = []
+            actor_cfg = service(client_file, "actor")
+            with open_session(actor_cfg.zenoh_client(ep, "actor")) as actor, \
+                    open_session(actor_cfg.zenoh_client(ep, "actor")) as reader, \
+                    open_session(service(client_file, "coordinator").zenoh_client(ep, "coordinator")) as coord:
+                reader.declare_subscriber(f"{P}/phase", lambda s, got=got: got.append(s.payload.to_bytes()))
+                time.sleep(1.0)
+                actor.put(f"{P}/phase", b"fake", congestion_control=BLOCK)  # an actor may not: denied
+                coord.put(f"{P}/phase", b"real", congestion_control=BLOCK)
+                deadline = time.monotonic() + 10
+                while b"real" not in got and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                time.sleep(0.3)
+            assert got == [b"real"], got
+            with pytest.raises(ZenohSetupError):  # TLS but no password
+                open_session(service(client_file, None, insecure=True).zenoh_client(ep)).close()
+            if mtls:
+                with pytest.raises(ZenohSetupError):  # a password but no client certificate
+                    open_session(service(bare_file, "actor").zenoh_client(ep, "actor")).close()
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            proc.communicate(timeout=30)
