@@ -11,6 +11,7 @@ module writes a key string.
     arl/<run>/phase                           PhaseAnnouncement, coordinator -> everyone (also a queryable)
     arl/<run>/weights/<role>                  Weights (net="policy"), learner_<role> -> actors (also a queryable)
     arl/<run>/value/<role>                    Weights (net="value"), learner_protagonist -> learner_adversary
+    arl/<run>/tickets/<actor_id>              Tickets, the coordinator's queryable (an actor asks for its own)
     arl/<run>/status/<service>/<process_id>   Status, queryable (and optionally published)
     arl/<run>/alive/<service>/<process_id>    liveliness token, one per process
 
@@ -123,6 +124,14 @@ class RunKeys:
     def value(self, role: str = "protagonist") -> str:
         """The value net of ``role`` (``V_P`` for the protagonist, read by the adversary learner)."""
         return f"{self.prefix}/value/{validate_role(role)}"
+
+    def tickets(self, actor_id: str) -> str:
+        """Where actor ``actor_id`` asks the coordinator (a query carrying its secret) for its ticket ids."""
+        return f"{self.prefix}/tickets/{validate_id(actor_id, 'actor id')}"
+
+    def tickets_sub(self) -> str:
+        """Every actor's tickets key (the coordinator's queryable)."""
+        return f"{self.prefix}/tickets/*"
 
     # --- observability ----------------------------------------------------------------------------
     def status(self, service: str, process_id: str) -> str:

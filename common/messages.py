@@ -15,6 +15,7 @@ kind                      class                   from -> to
 ``"phase"``               :class:`PhaseAnnouncement` coordinator -> everyone
 ``"weights"``             :class:`Weights`          learner -> actors (policy) / adversary learner (value)
 ``"status"``              :class:`Status`           any process -> whoever asks
+``"tickets"``             :class:`Tickets`          actor <-> coordinator (a query and its reply)
 ========================  ======================  =====================================================
 
 Receiving: ``decode(data, expect)`` (or ``decode_as(data, expect, Kind)``) returns a message or raises
@@ -47,7 +48,7 @@ import numpy as np
 
 from common.keys import ROLES, is_valid_id
 
-SCHEMA_VERSION: Final = 2
+SCHEMA_VERSION: Final = 3
 """The wire schema version. Any change to the wire format (a field added, removed, renamed, retyped or
 given a new meaning) bumps it; a decoder accepts only :data:`SUPPORTED_SCHEMAS`."""
 
@@ -92,6 +93,8 @@ integer (a seed or an index into the env's start list), or an explicit state as 
 _INT64_MIN: Final = -(2**63)
 _INT64_MAX: Final = 2**63 - 1
 _NAME_RE: Final = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.:/\-]*")
+_SECRET_RE: Final = re.compile(r"[A-Za-z0-9_-]{0,64}")
+MAX_SECRET_LEN: Final = 64
 
 
 # --------------------------------------------------------------------------------------------------
@@ -331,11 +334,33 @@ class Status:
     """Anything else, as JSON-like data (nil, bool, int, float, str, lists, string-keyed maps)."""
 
 
-Message: TypeAlias = TransitionBatch | EpisodeReport | PhaseAnnouncement | Weights | Status
-M = TypeVar("M", TransitionBatch, EpisodeReport, PhaseAnnouncement, Weights, Status)
+@dataclass(frozen=True, slots=True, kw_only=True)
+class Tickets:
+    """An actor's ticket ids, asked for privately (a query on ``tickets/<actor_id>``, schema 3).
+
+    The query's payload is this message from the actor (``ids`` empty, ``secret`` its own: the first one
+    the coordinator sees for an actor id binds it, and later queries must carry the same); the reply is
+    this message from the coordinator (``secret`` empty): the ids of the tickets it holds unfinished in
+    ``(iteration, phase)``. A training episode is run with a ticket id as its ``episode_id``, and counts
+    only if that id was given to that actor: ids are 62 random bits, so they cannot be guessed.
+    """
+
+    KIND: ClassVar[str] = "tickets"
+    run_id: str
+    actor_id: str
+    secret: str
+    """The actor's secret: 0 to 64 characters of ``[A-Za-z0-9_-]`` (empty in replies)."""
+    iteration: int
+    phase: Phase
+    ids: tuple[int, ...]
+    """Ticket ids (int64 >= 0), at most ``max_batch``; empty in a request."""
+
+
+Message: TypeAlias = TransitionBatch | EpisodeReport | PhaseAnnouncement | Weights | Status | Tickets
+M = TypeVar("M", TransitionBatch, EpisodeReport, PhaseAnnouncement, Weights, Status, Tickets)
 
 KINDS: Final[dict[str, type[Message]]] = {
-    cls.KIND: cls for cls in (TransitionBatch, EpisodeReport, PhaseAnnouncement, Weights, Status)
+    cls.KIND: cls for cls in (TransitionBatch, EpisodeReport, PhaseAnnouncement, Weights, Status, Tickets)
 }
 
 _FIELDS: Final[dict[str, tuple[str, ...]]] = {
@@ -700,7 +725,21 @@ def _decode_status(o: dict[str, Any], expect: RunShape) -> Status:
     return msg
 
 
+def _decode_tickets(o: dict[str, Any], expect: RunShape) -> Tickets:
+    msg = Tickets(
+        run_id=o["run_id"],
+        actor_id=_str(o["actor_id"], "actor_id"),
+        secret=_str(o["secret"], "secret"),
+        iteration=_int(o["iteration"], "iteration"),
+        phase=_str(o["phase"], "phase"),  # type: ignore[arg-type]
+        ids=_index_list(o["ids"], "ids", expect.limits),
+    )
+    _check_tickets(msg)
+    return msg
+
+
 _DECODERS: Final[dict[str, Callable[[dict[str, Any], RunShape], Message]]] = {
+    "tickets": _decode_tickets,
     "transitions": _decode_transitions,
     "episode": _decode_episode,
     "phase": _decode_phase,
@@ -819,6 +858,14 @@ def _check_phase(m: PhaseAnnouncement) -> None:
             _check_id(actor_id, "eval_starts key")
 
 
+def _check_tickets(m: Tickets) -> None:
+    _check_id(m.actor_id, "actor_id")
+    if _SECRET_RE.fullmatch(m.secret) is None:
+        raise DecodeError("bad_value", f"secret: 0 to {MAX_SECRET_LEN} characters of [A-Za-z0-9_-]")
+    _check_range(m.iteration, "iteration")
+    _check_enum(m.phase, "phase", PHASES)
+
+
 def _check_scalar(v: Any, name: str, lim: Limits) -> None:
     t = type(v)
     if t is bool:
@@ -916,6 +963,8 @@ def _to_wire(msg: Message, lim: Limits) -> dict[str, Any]:
             if m.eval_starts is not None:
                 wire["eval_starts"] = {k: _wire_array(np.asarray(v, dtype="<i8"), "int64")
                                        for k, v in m.eval_starts.items()}
+        case Tickets():
+            wire["ids"] = _wire_array(np.asarray(m.ids, dtype="<i8").reshape(-1), "int64")
         case Status():
             wire["counters"] = dict(m.counters)
             wire["dropped"] = dict(m.dropped)
@@ -1054,7 +1103,24 @@ def _norm_status(msg: Status, lim: Limits) -> Status:
     return m
 
 
+def _norm_tickets(msg: Tickets, lim: Limits) -> Tickets:
+    ids = tuple(_enc_int(i, "ids[]") for i in msg.ids)
+    if len(ids) > lim.max_batch or any(i < 0 for i in ids):
+        raise DecodeError("bad_value", f"ids: at most {lim.max_batch} ids >= 0")
+    m = Tickets(
+        run_id=_enc_id(msg.run_id, "run_id"),
+        actor_id=_enc_str(msg.actor_id, "actor_id"),
+        secret=_enc_str(msg.secret, "secret"),
+        iteration=_enc_int(msg.iteration, "iteration"),
+        phase=_enc_str(msg.phase, "phase"),  # type: ignore[arg-type]
+        ids=ids,
+    )
+    _check_tickets(m)
+    return m
+
+
 _NORMALISERS: Final[dict[type, Callable[[Any, Limits], Message]]] = {
+    Tickets: _norm_tickets,
     TransitionBatch: _norm_transitions,
     EpisodeReport: _norm_episode,
     PhaseAnnouncement: _norm_phase,
@@ -1236,6 +1302,7 @@ __all__ = [
     "Scalar",
     "StartRepr",
     "Status",
+    "Tickets",
     "TransitionBatch",
     "Weights",
     "decode",

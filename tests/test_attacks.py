@@ -3,7 +3,9 @@
 Two layers, each tested on its own:
 
 - **secure by default**: with an actor's credentials (leaked), fake weights, a fake ``done`` and another
-  role's keys are refused by the router; nothing is adopted, nobody exits, the run completes exactly;
+  role's keys are refused by the router; reports as a real actor (``actor-0``) count for nothing without
+  its ticket ids, which only its own secret gets; nothing is adopted, nobody exits, the run completes
+  exactly;
 - **defence in depth**: in an ``insecure`` run (so every message reaches the services, as it would with
   a router misconfigured), the services themselves reject weights of another architecture, a fake
   ``done`` or seq jump, episode reports from an actor never admitted or without a ticket, transitions
@@ -29,7 +31,7 @@ import yaml
 import zenoh
 
 from common.keys import RunKeys
-from common.messages import EpisodeReport, PhaseAnnouncement, TransitionBatch, Weights, encode
+from common.messages import EpisodeReport, PhaseAnnouncement, Tickets, TransitionBatch, Weights, encode
 from common.service_config import ServiceConfig
 from common.zenoh_session import loopback_client_config, open_session
 from services.guard import mlp_shapes
@@ -38,8 +40,8 @@ from tests.test_service import ROOT, SMOKE, _env, check_complete_run
 
 BLOCK = zenoh.CongestionControl.BLOCK
 HUGE = 10**12
-# Long enough to attack it mid-run (~5 iterations a second here), short enough for CI: 40 iterations of 4 + 4.
-RUN_ARGS = ["arl.iterations=40", "service.actors=2"]
+# Long enough to attack it mid-run (~5 iterations a second here), short enough for CI: 120 iterations of 4 + 4.
+RUN_ARGS = ["arl.iterations=120", "service.actors=2"]
 
 
 def _launch(out: Path, *overrides: str) -> subprocess.Popen[str]:
@@ -87,7 +89,7 @@ def _weights(keys: RunKeys, role: str, version: int, obs_dim: int = 2, act_dim: 
 
 def _done(keys: RunKeys, seq: int) -> bytes:
     return encode(PhaseAnnouncement(
-        run_id=keys.run_id, seq=seq, iteration=39, iterations=40, phase="done", quota=0, counted=0,
+        run_id=keys.run_id, seq=seq, iteration=119, iterations=120, phase="done", quota=0, counted=0,
         adversary_version=0, protagonist_version=0, value_version=0, credits=None, tickets=None,
         eval_round=0, eval_version=0, eval_starts=None))
 
@@ -136,6 +138,16 @@ def test_an_actors_leaked_credentials_cannot_take_a_secure_run_over(tmp_path: Pa
             time.sleep(0.1)
         # The thief may still read what actors read, but not what the coordinator holds for itself.
         assert [r for r in thief.get(keys.status_sub(), timeout=1.0) if r.ok is not None] == []
+        # (5) as actor-0: its ticket ids are 62 random bits, and only actor-0's secret gets them.
+        ask = encode(Tickets(run_id=keys.run_id, actor_id="actor-0", secret="guess", iteration=0,
+                             phase="adversary", ids=()))
+        assert [r for r in thief.get(keys.tickets("actor-0"), payload=ask, timeout=1.0) if r.ok is not None] == []
+        state = json.loads((tmp_path / "coordinator_state.json").read_text())
+        it, ph = state["clock"]["iteration"], state["clock"]["phase"]
+        for episode_id in range(20):  # the episode ids actor-0 would have used before tickets had ids
+            thief.put(keys.episodes("actor-0"), _report(keys, "actor-0", episode_id, it, ph),
+                      congestion_control=BLOCK)
+        thief.put(keys.episodes("mallory"), _report(keys, "mallory", 1, it, ph), congestion_control=BLOCK)
         time.sleep(1.0)
         st = _statuses(observer, keys)
         assert set(st) >= EVERYONE, sorted(st)  # nobody exited
@@ -144,6 +156,11 @@ def test_an_actors_leaked_credentials_cannot_take_a_secure_run_over(tmp_path: Pa
             assert st[actor].counters["adversary_version"] < HUGE
         versions = st["coordinator"].info["versions"]
         assert max(versions.values()) < HUGE, versions  # nothing fake cached
+        deadline = time.monotonic() + 20
+        while not {"wrong_secret", "no_ticket", "not_admitted"} <= set(st["coordinator"].dropped):
+            assert time.monotonic() < deadline, st["coordinator"].dropped
+            time.sleep(0.2)
+            st = _statuses(observer, keys)
     proc = _finish(tmp_path, launcher)
     check_complete_run(tmp_path, proc)
     assert "INSECURE" not in proc.stdout

@@ -188,6 +188,8 @@ def test_queries_and_liveliness_follow_the_matrix(secured: tuple[Router, Path]) 
         coordinator.declare_queryable(f"{P}/weights/protagonist",
                                       lambda q: q.reply(f"{P}/weights/protagonist", b"real"))
         coordinator.declare_queryable(f"{P}/phase", lambda q: q.reply(f"{P}/phase", b"real-phase"))
+        coordinator.declare_queryable(f"{P}/tickets/*", lambda q: q.reply(str(q.key_expr), b"ids"))
+        actor.declare_queryable(f"{P}/tickets/a0", lambda q: q.reply(f"{P}/tickets/a0", b"fake-ids"))
         # A leaked actor credential tries to answer for the coordinator, and to look like it.
         actor.declare_queryable(f"{P}/weights/protagonist", lambda q: q.reply(f"{P}/weights/protagonist", b"fake"))
         actor.declare_queryable(f"{P}/phase", lambda q: q.reply(f"{P}/phase", b"fake-phase"))
@@ -203,6 +205,8 @@ def test_queries_and_liveliness_follow_the_matrix(secured: tuple[Router, Path]) 
 
         assert answers(asker, f"{P}/weights/protagonist") == [b"real"]
         assert answers(asker, f"{P}/phase") == [b"real-phase"]
+        assert answers(asker, f"{P}/tickets/a0") == [b"ids"]  # the coordinator's, never another actor's
+        assert answers(observer, f"{P}/tickets/a0") == []
         assert answers(observer, f"{P}/status/**") == [b"status"]  # the wildcard `arl status` uses
         assert answers(observer, f"{P}/weights/protagonist") == []  # an observer reads status and phase only
         assert answers(asker, f"{P}/status/**") == []  # an actor asks only its own kind

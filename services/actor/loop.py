@@ -22,6 +22,7 @@ never counted), everything produced is sent, and the session stays open ``linger
 from __future__ import annotations
 
 import os
+import secrets
 import threading
 import time
 from dataclasses import dataclass, field
@@ -40,6 +41,7 @@ from common.messages import (
     EpisodeReport,
     PhaseAnnouncement,
     Status,
+    Tickets,
     TransitionBatch,
     Weights,
     decode_or_drop,
@@ -106,6 +108,9 @@ class Shared:
     eval_taken: set[tuple[int, int]] = field(default_factory=set)
     """``(eval_round, start index)`` evaluation episodes this process has started."""
     eval_episodes: int = 0
+    ticket_pool: dict[tuple[int, str], list[int]] = field(default_factory=dict)
+    """Ticket ids the coordinator gave this actor, not started yet, by ``(iteration, phase)``."""
+    ticket_used: set[int] = field(default_factory=set)
     ticket_waits: int = 0
     ticket_wait_s: float = 0.0
     waits: int = 0
@@ -121,9 +126,10 @@ class Shared:
                 self.phase = msg
                 self.lock.notify_all()
 
-    def take_work(self, stop: threading.Event) -> tuple[int, str] | EvalJob | None:
+    def take_work(self, stop: threading.Event) -> tuple[tuple[int, str], int | None] | EvalJob | NeedIds | None:
         """Wait (lock held) for an evaluation start or a ticket: the job, or the ``(iteration, phase)`` of
-        the training episode to start; None at the end."""
+        the training episode to start and its ticket id (None when free-running); :data:`NEED_IDS` when
+        a ticket is announced whose id this actor has not fetched yet; None at the end."""
         t0 = time.monotonic()
         waited = False
         try:
@@ -141,9 +147,17 @@ class Shared:
                     continue
                 tag = (p.iteration, p.phase)
                 n = self.started.get(tag, 0)
-                if p.tickets is None or n < p.tickets.get(self.actor_id, 0):
+                if p.tickets is None:
+                    self.started = {tag: n + 1}
+                    return tag, None
+                if n < p.tickets.get(self.actor_id, 0):
+                    pool = self.ticket_pool.get(tag)
+                    if not pool:
+                        return NEED_IDS  # fetched outside the lock, then asked again
+                    ticket_id = pool.pop()
+                    self.ticket_used.add(ticket_id)
                     self.started = {tag: n + 1}  # only the current phase's count matters
-                    return tag
+                    return tag, ticket_id
                 waited = True
                 self.lock.wait(0.1)
             return None
@@ -160,6 +174,13 @@ class Shared:
         if p.credits is None:
             return True
         return self.steps < p.credits.get(self.actor_id, 0)
+
+
+class NeedIds:
+    """What :meth:`Shared.take_work` returns when the coordinator must be asked for ticket ids."""
+
+
+NEED_IDS = NeedIds()
 
 
 @dataclass(frozen=True)
@@ -205,6 +226,7 @@ def run(args: ServiceArgs) -> int:
     obs_dim, act_dim, env_horizon = env_dims(cfg)
     shape = run_shape(cfg, obs_dim, act_dim)
     shared = Shared(actor_id)
+    secret = secrets.token_urlsafe(32)  # binds this actor id at the coordinator: only it gets its ticket ids
     learning_adversary = cfg.arl.adversary == "sac"
     roles_needed = [PROTAGONIST] + ([ADVERSARY] if learning_adversary else [])
     started = time.time()
@@ -230,6 +252,28 @@ def run(args: ServiceArgs) -> int:
             applied = gate.resolve(replies)
             if applied is not None:
                 shared.on_phase(applied)
+
+        def fetch_tickets() -> int:
+            """Ask the coordinator (privately: a query with this actor's secret) for its ticket ids; the new
+            ones go to the pool of their ``(iteration, phase)``. Returns how many were new, -1 without a reply."""
+            ask = encode(Tickets(run_id=svc.run_id, actor_id=actor_id, secret=secret, iteration=0,
+                                 phase="adversary", ids=()), shape.limits)
+            new = -1
+            for reply in session.get(keys.tickets(actor_id), payload=ask, timeout=2.0):
+                if reply.ok is None:
+                    continue
+                msg = decode_or_drop(reply.ok.payload.to_bytes(), shape, Tickets, shared.drops)
+                if msg is None or msg.actor_id != actor_id:
+                    continue
+                new = max(new, 0)
+                with shared.lock:
+                    pool = shared.ticket_pool.setdefault((msg.iteration, msg.phase), [])
+                    fresh = [i for i in msg.ids if i not in shared.ticket_used and i not in pool]
+                    pool.extend(fresh)
+                    shared.ticket_pool = {k: v for k, v in shared.ticket_pool.items()
+                                          if k == (msg.iteration, msg.phase) or v}
+                    new += len(fresh)
+            return new
 
         def on_weights(sample: zenoh.Sample) -> None:
             msg = decode_or_drop(sample.payload.to_bytes(), shape, Weights, shared.drops)
@@ -271,10 +315,12 @@ def run(args: ServiceArgs) -> int:
                       for role in roles_needed}
         episodes_pub = session.declare_publisher(keys.episodes(actor_id),
                                                  congestion_control=zenoh.CongestionControl.BLOCK)
-        token = session.liveliness().declare_token(keys.alive(SERVICE, actor_id))  # keep the reference
-
         # Late join: ask for what is current (the coordinator answers), until there is something to act with.
-        while not stop.is_set() and not _ready(shared, roles_needed):
+        # First of all bind this actor id to its secret (its first tickets query): before its liveliness
+        # token, and so its credits, show the id to anyone.
+        bound = False
+        while not stop.is_set() and not (bound and _ready(shared, roles_needed)):
+            bound = bound or fetch_tickets() >= 0
             for key in [keys.phase] + [keys.weights(r) for r in roles_needed]:
                 for reply in session.get(key, timeout=1.0):
                     if reply.ok is not None:
@@ -284,6 +330,7 @@ def run(args: ServiceArgs) -> int:
                             on_weights(reply.ok)
             if not _ready(shared, roles_needed):
                 stop.wait(0.2)
+        token = session.liveliness().declare_token(keys.alive(SERVICE, actor_id))  # keep the reference
         say(f"ready: phase {shared.phase.phase if shared.phase else None}, versions "
             f"{ {r: shared.slots[r].version for r in roles_needed} }")
 
@@ -396,14 +443,22 @@ def run(args: ServiceArgs) -> int:
             try:
                 while not stop.is_set():
                     with shared.lock:
-                        ticket = shared.take_work(stop)
-                        if ticket is None:
+                        work = shared.take_work(stop)
+                        if work is None:
                             break
-                        episode_id = shared.next_episode
-                        shared.next_episode += 1
-                    if isinstance(ticket, EvalJob):
-                        evaluate_start(ticket, episode_id)
+                        if not isinstance(work, NeedIds):
+                            episode_id = shared.next_episode
+                            shared.next_episode += 1
+                    if isinstance(work, NeedIds):
+                        if fetch_tickets() <= 0:
+                            stop.wait(0.05)  # not handed out yet (or the announcement ran ahead of it)
                         continue
+                    if isinstance(work, EvalJob):
+                        evaluate_start(work, episode_id)
+                        continue
+                    ticket, ticket_id = work
+                    if ticket_id is not None:
+                        episode_id = ticket_id  # the episode is known by its ticket: only this actor has it
                     current.clear()
                     current.update(episode=episode_id, episode_tag=ticket,
                                    last_version={PROTAGONIST: 0, ADVERSARY: 0})

@@ -33,10 +33,13 @@ One loop (:func:`run`), ticking every ~20 ms; the Zenoh callbacks only decode-or
 
 from __future__ import annotations
 
+import hmac
 import importlib.util
 import json
 import os
 import queue
+import secrets
+import threading
 import time
 from collections import Counter
 from typing import Any
@@ -57,6 +60,7 @@ from common.messages import (
     Phase,
     PhaseAnnouncement,
     Status,
+    Tickets,
     Weights,
     decode_or_drop,
     encode,
@@ -103,6 +107,13 @@ def run(args: ServiceArgs) -> int:
     # Tickets of the current (iteration, phase): issued to each actor, and its episodes counted.
     issued: dict[str, int] = {}
     reported: Counter[str] = Counter()
+    # The ids of the unfinished tickets of each actor (62 random bits each: an episode counts only with
+    # one of its own actor's), and the secret each actor bound its id with (its first tickets query).
+    ticket_ids: dict[str, list[int]] = {}
+    ticket_history: dict[str, set[int]] = {}  # every ticket id each actor was given in this process's life
+    bound: dict[str, str] = {}
+    bound_lock = threading.Lock()
+    ticket_view: dict[str, Any] = {"now": (0, "adversary", {})}  # what the queryable answers (swapped whole)
     eval_env = make_env(cfg.env, render_mode="rgb_array")  # its starts, and the figures
     eval_rounds = 0
     active: EvalRound | None = None  # the evaluation round being run, if any
@@ -165,6 +176,9 @@ def run(args: ServiceArgs) -> int:
                 break
             actor = min(open_, key=lambda a: (outstanding(a), issued.get(a, 0), a))
             issued[actor] = issued.get(actor, 0) + 1
+            ticket_id = secrets.randbits(62)
+            ticket_ids.setdefault(actor, []).append(ticket_id)
+            ticket_history.setdefault(actor, set()).add(ticket_id)
             free -= 1
             given = True
         return given
@@ -213,6 +227,25 @@ def run(args: ServiceArgs) -> int:
             if held is None or msg.version > held[0]:
                 weights[key] = (msg.version, data, msg)
 
+        def on_tickets_query(query: zenoh.Query) -> None:
+            """An actor asks for its ticket ids, with its secret; it gets them only with the right one."""
+            payload = query.payload
+            msg = decode_or_drop(payload.to_bytes() if payload is not None else b"", shape, Tickets, drops)
+            if msg is None:
+                return
+            key = str(query.key_expr)
+            if key != keys.tickets(msg.actor_id) or not msg.secret:
+                drops.add("wrong_sender")
+                return
+            with bound_lock:
+                secret = bound.setdefault(msg.actor_id, msg.secret)  # the first one binds the id
+            if not hmac.compare_digest(secret, msg.secret):
+                drops.add("wrong_secret")
+                return
+            iteration, phase, ids = ticket_view["now"]
+            query.reply(key, encode(Tickets(run_id=svc.run_id, actor_id=msg.actor_id, secret="", iteration=iteration,
+                                            phase=phase, ids=ids.get(msg.actor_id, ())), shape.limits))
+
         def on_alive(sample: zenoh.Sample) -> None:
             membership.put((sample.kind, str(sample.key_expr)))
 
@@ -258,6 +291,7 @@ def run(args: ServiceArgs) -> int:
         for key in (keys.weights(PROTAGONIST), keys.weights(ADVERSARY), keys.value(PROTAGONIST)):
             session.declare_queryable(key, reply_with(key, weights, lambda held: held[1]))
         session.declare_queryable(keys.status(SERVICE, pid), on_status_query)
+        session.declare_queryable(keys.tickets_sub(), on_tickets_query)
         phase_pub = session.declare_publisher(keys.phase, congestion_control=zenoh.CongestionControl.BLOCK)
         token = session.liveliness().declare_token(keys.alive(SERVICE, pid))
 
@@ -275,6 +309,9 @@ def run(args: ServiceArgs) -> int:
 
         def announce() -> None:
             nonlocal seq
+            # First what the tickets queryable answers: an actor asks as soon as it sees its tickets.
+            ticket_view["now"] = (min(clock.iteration, arl.iterations - 1), clock.phase if not clock.done else "done",
+                                  {a: tuple(ids) for a, ids in ticket_ids.items() if ids})
             v = versions()
             phase: Phase
             if active is not None:
@@ -386,9 +423,9 @@ def run(args: ServiceArgs) -> int:
                 if r.is_eval and active is not None and r.start_index not in active.owed.get(r.actor_id, ()):
                     drops.add("not_owed")  # an evaluation start this actor was not given
                     continue
-                if (not r.is_eval and not svc.free_running and not clock.done and r.iteration == clock.iteration
-                        and r.phase == clock.phase and outstanding(r.actor_id) == 0):
-                    drops.add("no_ticket")  # the phase's episodes count only against tickets given to that actor
+                if (not r.is_eval and not svc.free_running
+                        and r.episode_id not in ticket_history.get(r.actor_id, ())):
+                    drops.add("no_ticket")  # a training episode runs on a ticket id given to that very actor
                     continue
                 seen.add((r.actor_id, r.episode_id))
                 last_report_steps[r.actor_id] = max(last_report_steps.get(r.actor_id, 0), r.actor_steps)
@@ -407,6 +444,11 @@ def run(args: ServiceArgs) -> int:
                 totals["adversary_steps"] += r.adversary_steps
                 counted = (not r.is_eval and not clock.done and r.iteration == clock.iteration
                            and r.phase == clock.phase)
+                if counted and not svc.free_running:
+                    mine = ticket_ids.get(r.actor_id, [])
+                    counted = r.episode_id in mine  # one of this phase's, not yet counted
+                    if counted:
+                        mine.remove(r.episode_id)
                 if counted:
                     counts[f"{r.iteration}/{r.phase}"] += 1
                     totals["counted"] += 1
@@ -422,6 +464,7 @@ def run(args: ServiceArgs) -> int:
                     changed = True
                     issued.clear()  # tickets are per (iteration, phase)
                     reported.clear()
+                    ticket_ids.clear()
                     ended = f"{r.iteration}/{r.phase}"
                     metric("phase", iteration=clock.iteration, phase=clock.phase, versions=versions(),
                            ended=ended, ended_episodes=counts[ended])
