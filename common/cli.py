@@ -29,7 +29,7 @@ def _run(args: argparse.Namespace) -> int:
 def _status(args: argparse.Namespace) -> int:
     from services.launch import status
 
-    return status(args.run, connect=args.connect, as_json=args.json)
+    return status(args.run, connect=args.connect, as_json=args.json, credentials=args.credentials)
 
 
 def _credentials(args: argparse.Namespace) -> int:
@@ -68,6 +68,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
                    help="Zenoh endpoint of the run's router (default: the one in the config)")
     p.add_argument("--json", action="store_true", help="one JSON object per process")
+    p.add_argument("--credentials", default=None, metavar="DIR",
+                   help="the run's credentials folder (default: the config's service.credentials); "
+                        "arl status logs in as the read-only observer")
     p.set_defaults(func=_status)
 
     p = sub.add_parser("credentials", help="make a folder of fresh Zenoh credentials (one per role) for a run")
@@ -92,8 +95,9 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except Exception as exc:  # a clean message for the errors users make; tracebacks for our own bugs
         from common.config import ConfigError
+        from common.credentials import CredentialsError
 
-        if isinstance(exc, (ConfigError, FileNotFoundError)):
+        if isinstance(exc, (ConfigError, FileNotFoundError, CredentialsError)):
             print(f"arl: {exc}", file=sys.stderr)
             return 2
         raise

@@ -196,10 +196,14 @@ def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: st
     return 0 if summary_path.is_file() and codes.get("coordinator") == 0 else 1
 
 
-def status(target: str | Path, connect: list[str] | None = None, as_json: bool = False) -> int:
-    """``arl status``: print every process's status of the run in ``target`` (run dir or its config)."""
+def status(target: str | Path, connect: list[str] | None = None, as_json: bool = False,
+           credentials: str | None = None) -> int:
+    """``arl status``: print every process's status of the run in ``target`` (run dir or its config), as
+    the read-only ``observer`` (``credentials`` overrides the config's folder)."""
     path = Path(target)
     cfg: ServiceRunConfig = load_service_config(path / "config.yaml" if path.is_dir() else path)
+    if credentials is not None:
+        cfg.service.credentials = credentials
     zc = cfg.service.zenoh_client(connect, "observer")
     zc.connect_timeout_ms = 2000
     with open_session(zc) as session:
