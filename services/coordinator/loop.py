@@ -110,6 +110,7 @@ def run(args: ServiceArgs) -> int:
     # The ids of the unfinished tickets of each actor (62 random bits each: an episode counts only with
     # one of its own actor's), and the secret each actor bound its id with (its first tickets query).
     ticket_ids: dict[str, list[int]] = {}
+    voided: Counter[str] = Counter()  # tickets of the current phase given up after a liveliness flap
     ticket_history: dict[str, set[int]] = {}  # every ticket id each actor was given in this process's life
     bound: dict[str, str] = {}
     bound_lock = threading.Lock()
@@ -162,7 +163,7 @@ def run(args: ServiceArgs) -> int:
     last_eval: dict[str, Any] = evaluations[-1] if evaluations else {}
 
     def outstanding(actor: str) -> int:
-        return max(0, issued.get(actor, 0) - reported[actor])
+        return max(0, issued.get(actor, 0) - reported[actor] - voided[actor])
 
     def issue_tickets() -> bool:
         """Hand out what the phase still needs to the live actors, fewest unfinished first; True if any."""
@@ -389,6 +390,11 @@ def run(args: ServiceArgs) -> int:
                         credits[process_id] = granted
                         credits_dead -= granted
                         written_off -= unused
+                        # Its unfinished tickets are given up: a report it put while its link was down is
+                        # lost for good, and the phase would wait for it forever (seen: a router restart).
+                        # One that does arrive is received, not counted; the phase runs a replacement.
+                        voided[process_id] += outstanding(process_id)
+                        ticket_ids.pop(process_id, None)
                     elif service == "actor" and process_id not in credits:
                         credits[process_id] = 0
                     say(f"joined: {service} {process_id}")
@@ -465,6 +471,7 @@ def run(args: ServiceArgs) -> int:
                     issued.clear()  # tickets are per (iteration, phase)
                     reported.clear()
                     ticket_ids.clear()
+                    voided.clear()
                     ended = f"{r.iteration}/{r.phase}"
                     metric("phase", iteration=clock.iteration, phase=clock.phase, versions=versions(),
                            ended=ended, ended_episodes=counts[ended])
