@@ -50,7 +50,17 @@ def _run(args: argparse.Namespace) -> int:
 def _status(args: argparse.Namespace) -> int:
     from services.launch import status
 
-    return status(args.run, connect=args.connect, as_json=args.json, overrides=args.set)
+    return status(args.run, connect=args.connect, as_json=args.json, overrides=args.set,
+                  credentials=args.credentials)
+
+
+def _credentials(args: argparse.Namespace) -> int:
+    from common.credentials import make_credentials
+
+    out = make_credentials(args.folder, args.owner)
+    print(f"arl credentials: one password per role in {out} (files 0600); give every process "
+          f"--set service.credentials={out}")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -82,7 +92,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="one JSON object per process")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="the same overrides as arl run got (e.g. --set service.run_id=mine), applied to the config")
+    p.add_argument("--credentials", default=None, metavar="DIR",
+                   help="the run's credentials folder (default: the config's service.credentials); "
+                        "arl status logs in as the read-only observer")
     p.set_defaults(func=_status)
+
+    p = sub.add_parser("credentials", help="make a folder of fresh Zenoh credentials (one per role) for a run")
+    p.add_argument("folder", help="where the files go (made 0700; files 0600)")
+    p.add_argument("--owner", type=int, default=None, metavar="UID",
+                   help="give the files to this uid (needs root; e.g. 10001, the images' user)")
+    p.set_defaults(func=_credentials)
 
     p = sub.add_parser("report", help="draw the figures of a run, or of a set of runs, from their saved files")
     p.add_argument("path", help="a run directory (with config.yaml) or a directory of METHOD-seedN runs")
@@ -104,9 +123,13 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except Exception as exc:  # a clean message for the errors users make; tracebacks for our own bugs
         from common.config import ConfigError
+<<<<<<< HEAD
         from common.zenoh_session import ZenohSetupError
+=======
+        from common.credentials import CredentialsError
+>>>>>>> sec
 
-        if isinstance(exc, (ConfigError, FileNotFoundError)):
+        if isinstance(exc, (ConfigError, FileNotFoundError, CredentialsError)):
             print(f"arl: {exc}", file=sys.stderr)
             return 2
         if isinstance(exc, ZenohSetupError):  # e.g. no router at the endpoint

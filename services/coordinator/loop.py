@@ -33,10 +33,13 @@ One loop (:func:`run`), ticking every ~20 ms; the Zenoh callbacks only decode-or
 
 from __future__ import annotations
 
+import hmac
 import importlib.util
 import json
 import os
 import queue
+import secrets
+import threading
 import time
 from collections import Counter
 from typing import Any
@@ -57,6 +60,7 @@ from common.messages import (
     Phase,
     PhaseAnnouncement,
     Status,
+    Tickets,
     Weights,
     decode_or_drop,
     encode,
@@ -64,6 +68,7 @@ from common.messages import (
 from common.service_config import run_shape
 from common.zenoh_session import open_session
 from services.coordinator.evaluation import EVALUATION, EvalRound
+from services.guard import network_shapes, weights_fit
 from services.runtime import Every, ServiceArgs, env_dims, log, stop_event, write_json_atomic
 
 SERVICE = "coordinator"
@@ -102,6 +107,14 @@ def run(args: ServiceArgs) -> int:
     # Tickets of the current (iteration, phase): issued to each actor, and its episodes counted.
     issued: dict[str, int] = {}
     reported: Counter[str] = Counter()
+    # The ids of the unfinished tickets of each actor (62 random bits each: an episode counts only with
+    # one of its own actor's), and the secret each actor bound its id with (its first tickets query).
+    ticket_ids: dict[str, list[int]] = {}
+    voided: Counter[str] = Counter()  # tickets of the current phase given up after a liveliness flap
+    ticket_history: dict[str, set[int]] = {}  # every ticket id each actor was given in this process's life
+    bound: dict[str, str] = {}
+    bound_lock = threading.Lock()
+    ticket_view: dict[str, Any] = {"now": (0, "adversary", {})}  # what the queryable answers (swapped whole)
     eval_env = make_env(cfg.env, render_mode="rgb_array")  # its starts, and the figures
     eval_rounds = 0
     active: EvalRound | None = None  # the evaluation round being run, if any
@@ -134,6 +147,7 @@ def run(args: ServiceArgs) -> int:
                 "number": active.number, "iteration": active.iteration, "final": active.final}}}, indent=None)
 
     drops = DropCounter()
+    nets = network_shapes(cfg, obs_dim, act_dim)
     reports: queue.Queue[EpisodeReport] = queue.Queue()
     membership: queue.Queue[tuple[zenoh.SampleKind, str]] = queue.Queue()
     learner_status: dict[str, Status] = {}  # written by a subscriber thread: iterate over list() copies
@@ -149,7 +163,7 @@ def run(args: ServiceArgs) -> int:
     last_eval: dict[str, Any] = evaluations[-1] if evaluations else {}
 
     def outstanding(actor: str) -> int:
-        return max(0, issued.get(actor, 0) - reported[actor])
+        return max(0, issued.get(actor, 0) - reported[actor] - voided[actor])
 
     def issue_tickets() -> bool:
         """Hand out what the phase still needs to the live actors, fewest unfinished first; True if any."""
@@ -163,6 +177,9 @@ def run(args: ServiceArgs) -> int:
                 break
             actor = min(open_, key=lambda a: (outstanding(a), issued.get(a, 0), a))
             issued[actor] = issued.get(actor, 0) + 1
+            ticket_id = secrets.randbits(62)
+            ticket_ids.setdefault(actor, []).append(ticket_id)
+            ticket_history.setdefault(actor, set()).add(ticket_id)
             free -= 1
             given = True
         return given
@@ -178,7 +195,9 @@ def run(args: ServiceArgs) -> int:
                 if isinstance(value, (int, float)) and not isinstance(value, bool):
                     board.add_scalar(f"{kind}/{name}", value, step)
 
-    with open_session(svc.zenoh_client(args.connect)) as session:
+    if (insecure := svc.security_line()) is not None:
+        say(insecure)
+    with open_session(svc.zenoh_client(args.connect, SERVICE)) as session:
         def on_report(sample: zenoh.Sample) -> None:
             msg = decode_or_drop(sample.payload.to_bytes(), shape, EpisodeReport, drops)
             if msg is None:
@@ -202,9 +221,31 @@ def run(args: ServiceArgs) -> int:
             if key != str(sample.key_expr):
                 drops.add("wrong_key")
                 return
+            if not weights_fit(msg, nets):
+                drops.add("wrong_shape")  # another architecture: never cached, never served
+                return
             held = weights.get(key)
             if held is None or msg.version > held[0]:
                 weights[key] = (msg.version, data, msg)
+
+        def on_tickets_query(query: zenoh.Query) -> None:
+            """An actor asks for its ticket ids, with its secret; it gets them only with the right one."""
+            payload = query.payload
+            msg = decode_or_drop(payload.to_bytes() if payload is not None else b"", shape, Tickets, drops)
+            if msg is None:
+                return
+            key = str(query.key_expr)
+            if key != keys.tickets(msg.actor_id) or not msg.secret:
+                drops.add("wrong_sender")
+                return
+            with bound_lock:
+                secret = bound.setdefault(msg.actor_id, msg.secret)  # the first one binds the id
+            if not hmac.compare_digest(secret, msg.secret):
+                drops.add("wrong_secret")
+                return
+            iteration, phase, ids = ticket_view["now"]
+            query.reply(key, encode(Tickets(run_id=svc.run_id, actor_id=msg.actor_id, secret="", iteration=iteration,
+                                            phase=phase, ids=ids.get(msg.actor_id, ())), shape.limits))
 
         def on_alive(sample: zenoh.Sample) -> None:
             membership.put((sample.kind, str(sample.key_expr)))
@@ -251,6 +292,7 @@ def run(args: ServiceArgs) -> int:
         for key in (keys.weights(PROTAGONIST), keys.weights(ADVERSARY), keys.value(PROTAGONIST)):
             session.declare_queryable(key, reply_with(key, weights, lambda held: held[1]))
         session.declare_queryable(keys.status(SERVICE, pid), on_status_query)
+        session.declare_queryable(keys.tickets_sub(), on_tickets_query)
         phase_pub = session.declare_publisher(keys.phase, congestion_control=zenoh.CongestionControl.BLOCK)
         token = session.liveliness().declare_token(keys.alive(SERVICE, pid))
 
@@ -268,6 +310,9 @@ def run(args: ServiceArgs) -> int:
 
         def announce() -> None:
             nonlocal seq
+            # First what the tickets queryable answers: an actor asks as soon as it sees its tickets.
+            ticket_view["now"] = (min(clock.iteration, arl.iterations - 1), clock.phase if not clock.done else "done",
+                                  {a: tuple(ids) for a, ids in ticket_ids.items() if ids})
             v = versions()
             phase: Phase
             if active is not None:
@@ -345,6 +390,11 @@ def run(args: ServiceArgs) -> int:
                         credits[process_id] = granted
                         credits_dead -= granted
                         written_off -= unused
+                        # Its unfinished tickets are given up: a report it put while its link was down is
+                        # lost for good, and the phase would wait for it forever (seen: a router restart).
+                        # One that does arrive is received, not counted; the phase runs a replacement.
+                        voided[process_id] += outstanding(process_id)
+                        ticket_ids.pop(process_id, None)
                     elif service == "actor" and process_id not in credits:
                         credits[process_id] = 0
                     say(f"joined: {service} {process_id}")
@@ -370,8 +420,18 @@ def run(args: ServiceArgs) -> int:
                     r = reports.get_nowait()
                 except queue.Empty:
                     return changed
+                if r.actor_id not in credits and r.actor_id not in gone:
+                    drops.add("not_admitted")  # no actor of this run (never seen alive): nothing it says counts
+                    continue
                 if (r.actor_id, r.episode_id) in seen:
                     totals["duplicates"] += 1
+                    continue
+                if r.is_eval and active is not None and r.start_index not in active.owed.get(r.actor_id, ()):
+                    drops.add("not_owed")  # an evaluation start this actor was not given
+                    continue
+                if (not r.is_eval and not svc.free_running
+                        and r.episode_id not in ticket_history.get(r.actor_id, ())):
+                    drops.add("no_ticket")  # a training episode runs on a ticket id given to that very actor
                     continue
                 seen.add((r.actor_id, r.episode_id))
                 last_report_steps[r.actor_id] = max(last_report_steps.get(r.actor_id, 0), r.actor_steps)
@@ -391,6 +451,11 @@ def run(args: ServiceArgs) -> int:
                 totals["adversary_decisions"] += -(-r.adversary_steps // arl.adversary_action_repeat)
                 counted = (not r.is_eval and not clock.done and r.iteration == clock.iteration
                            and r.phase == clock.phase)
+                if counted and not svc.free_running:
+                    mine = ticket_ids.get(r.actor_id, [])
+                    counted = r.episode_id in mine  # one of this phase's, not yet counted
+                    if counted:
+                        mine.remove(r.episode_id)
                 if counted:
                     counts[f"{r.iteration}/{r.phase}"] += 1
                     totals["counted"] += 1
@@ -406,6 +471,8 @@ def run(args: ServiceArgs) -> int:
                     changed = True
                     issued.clear()  # tickets are per (iteration, phase)
                     reported.clear()
+                    ticket_ids.clear()
+                    voided.clear()
                     ended = f"{r.iteration}/{r.phase}"
                     metric("phase", iteration=clock.iteration, phase=clock.phase, versions=versions(),
                            ended=ended, ended_episodes=counts[ended])
