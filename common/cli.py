@@ -123,11 +123,8 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except Exception as exc:  # a clean message for the errors users make; tracebacks for our own bugs
         from common.config import ConfigError
-<<<<<<< HEAD
-        from common.zenoh_session import ZenohSetupError
-=======
         from common.credentials import CredentialsError
->>>>>>> sec
+        from common.zenoh_session import ZenohSetupError
 
         if isinstance(exc, (ConfigError, FileNotFoundError, CredentialsError)):
             print(f"arl: {exc}", file=sys.stderr)
