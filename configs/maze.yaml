@@ -11,6 +11,9 @@ arl:
   adversary_episodes: 10
   protagonist_episodes: 10
   iterations: 50
+  # Extensions (docs/algorithm.md; scripts/maze_experiment.py's ASAC-paper turns them off): the adversary
+  # holds each action for 10 steps, so its random exploration travels along corridors.
+  adversary_action_repeat: 10
 protagonist:
   hidden: [64, 64]
   lr: 3.0e-4
