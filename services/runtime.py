@@ -57,12 +57,19 @@ def service_args(service: str, args: argparse.Namespace) -> ServiceArgs:
 
 def exit_on_setup_error(service: str, main: Callable[[], int]) -> int:
     """``main()``, or 1 with one line on stderr where Zenoh could not be set up (no router at the
-    endpoint, a port already taken, a bad Zenoh config): a deployment error, not a bug, so no traceback."""
+    endpoint, a port already taken, a bad Zenoh config), 2 where the config or the credentials are wrong:
+    deployment errors, not bugs, so no traceback."""
+    from common.config import ConfigError
+    from common.credentials import CredentialsError
+
     try:
         return main()
     except ZenohSetupError as exc:
         print(f"{service}: {exc.one_line()}", file=sys.stderr, flush=True)
         return 1
+    except (ConfigError, CredentialsError) as exc:
+        print(f"{service}: {' '.join(str(exc).split())}", file=sys.stderr, flush=True)
+        return 2
 
 
 def default_process_id(service: str, pid: int) -> str:

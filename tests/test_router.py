@@ -56,6 +56,19 @@ def _still_running(proc: subprocess.Popen[str], for_s: float) -> bool:
     return True
 
 
+def _listening(port: int, within_s: float) -> bool:
+    """The router accepts TCP connections on ``port`` (it listens only once its signal handlers are set)."""
+    import socket
+
+    deadline = time.monotonic() + within_s
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return True
+        time.sleep(0.05)
+    return False
+
+
 def _stop(proc: subprocess.Popen[str]) -> str:
     if proc.poll() is None:
         proc.send_signal(signal.SIGTERM)
@@ -120,7 +133,7 @@ def test_router_without_until_done_runs_until_sigterm_and_until_done_needs_a_con
     port = free_port()
     router = _router(port)
     try:
-        assert _still_running(router, 1.0)
+        assert _listening(port, 60) and _still_running(router, 1.0)  # a loaded machine may take a while to start it
     finally:
         out = _stop(router)
     assert router.returncode == 0 and "router listening on" in out, out

@@ -346,7 +346,7 @@ def test_a_learner_answers_a_status_query_that_comes_before_its_loop_has_begun(t
     import threading
 
     cfg = yaml.safe_load(SMOKE.read_text())
-    cfg["service"].update(run_id="early")
+    cfg["service"].update(run_id="early", insecure=True)  # the test's router is an open one
     cfg_path = tmp_path / "config.yaml"
     cfg_path.write_text(yaml.safe_dump(cfg))
     keys = RunKeys("early")
@@ -378,7 +378,7 @@ def test_a_service_with_no_router_says_so_in_one_line_and_exits_non_zero(tmp_pat
     where = f"tcp/127.0.0.1:{port}"  # nobody listens there
     out = subprocess.run([sys.executable, "-m", f"services.{service}", "--config", str(SMOKE), "--connect", where,
                           "--run-dir", str(tmp_path), "--id", service,
-                          "--set", "service.zenoh.connect_timeout_ms=500"],
+                          "--set", "service.zenoh.connect_timeout_ms=500", "--set", "service.insecure=true"],
                          cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
     assert out.returncode != 0
     lines = out.stderr.strip().splitlines()
@@ -388,7 +388,8 @@ def test_a_service_with_no_router_says_so_in_one_line_and_exits_non_zero(tmp_pat
 
 def test_arl_status_with_no_router_says_so_in_one_line(port: int) -> None:
     where = f"tcp/127.0.0.1:{port}"  # nobody listens there
-    out = subprocess.run([sys.executable, "-m", "common.cli", "status", str(SMOKE), "--connect", where],
+    out = subprocess.run([sys.executable, "-m", "common.cli", "status", str(SMOKE), "--connect", where,
+                          "--set", "service.insecure=true"],
                          cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)
     assert out.returncode != 0
     lines = out.stderr.strip().splitlines()
@@ -413,11 +414,13 @@ def test_arl_status_takes_the_same_overrides_as_arl_run(tmp_path: Path, router_p
     """Pointed at a config file, ``arl status`` asks for the run that ``--set`` makes of it (its run id)."""
     where = f"tcp/127.0.0.1:{router_port}"
     actor = subprocess.Popen([sys.executable, "-m", "services.actor", "--config", str(SMOKE), "--connect", where,
-                              "--run-dir", str(tmp_path), "--id", "actor-renamed", "--set", "service.run_id=renamed"],
+                              "--run-dir", str(tmp_path), "--id", "actor-renamed", "--set", "service.run_id=renamed",
+                              "--set", "service.insecure=true"],  # the test's router is an open one
                              cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
     def arl_status(*args: str) -> subprocess.CompletedProcess[str]:
-        return subprocess.run([sys.executable, "-m", "common.cli", "status", str(SMOKE), "--connect", where, *args],
+        return subprocess.run([sys.executable, "-m", "common.cli", "status", str(SMOKE), "--connect", where,
+                               "--set", "service.insecure=true", *args],
                               cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=60)
 
     try:

@@ -80,6 +80,11 @@ def _draw_maze(ax: Any, maze: Any, grid: np.ndarray, vmin: float, vmax: float, c
     return im
 
 
+def _cell(key: str) -> tuple[int, int]:
+    row, col = key.split(",")
+    return int(row), int(col)
+
+
 def _rect(col: int, row: int, colour: str, fill: bool) -> Any:
     from matplotlib.patches import Rectangle
 
@@ -130,7 +135,7 @@ def run_figures(run_dir: str | Path) -> list[str]:
     im = None
     for ax, e in zip(top_row, checkpoints, strict=False):
         ax.axis("on")
-        counts = {tuple(int(x) for x in k.split(",")): float(v) for k, v in e["instruments"]["handover_counts"].items()}
+        counts = {_cell(k): float(v) for k, v in e["instruments"]["handover_counts"].items()}
         share = {k: v / sum(counts.values()) for k, v in counts.items()}
         im = _draw_maze(ax, maze, _grid(maze, share), 0.0, max(share.values()) if share else 1.0, cmap="magma")
         ax.set_title(f"hand-overs to ep {e['episode']}", fontsize=8)
