@@ -59,7 +59,7 @@ def test_handover_counts_key_cells_by_row_and_column():
 
 
 def test_arl_train_records_hand_overs_and_instruments_and_arl_report_draws_them(tmp_path: Path):
-    from common.arl.report import run_figures
+    from common.arl.report import compare_returns, run_figures
     from common.arl.runner import train_from_file
 
     out = tmp_path / "run"
@@ -86,3 +86,5 @@ def test_arl_train_records_hand_overs_and_instruments_and_arl_report_draws_them(
     assert inst["adversary/alpha"] > 0 and inst["protagonist/alpha"] > 0
     assert run_figures(out) == ["curve.png", "instruments.png"]
     assert (out / "instruments.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    side = compare_returns([out, out], ["a", "b"], tmp_path / "side.png")
+    assert Path(side).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

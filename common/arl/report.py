@@ -207,3 +207,32 @@ def set_curves(set_dir: str | Path, out: str | Path | None = None) -> str | None
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return str(path)
+
+
+def compare_returns(run_dirs: list[str | Path], labels: list[str], out: str | Path) -> str:
+    """One row of maze heatmaps, the final evaluation return from every start of each run, on one shared
+    colour scale with a colour bar (goal filled green, reset cell framed magenta)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    grids = []
+    maze = None
+    for run_dir in run_dirs:
+        maze = _maze(Path(run_dir))
+        if maze is None:
+            raise ValueError(f"{run_dir}: not a maze run")
+        final = _evaluations(Path(run_dir))[-1]
+        grids.append(_grid(maze, {tuple(maze.cell_of(p["start"])): p["return"] for p in final["per_start"]}))
+    lo = float(min(np.nanmin(g) for g in grids))
+    hi = float(max(np.nanmax(g) for g in grids))
+    fig, axes = plt.subplots(1, len(grids), figsize=(2.6 * len(grids) + 0.8, 3.0), squeeze=False)
+    im = None
+    for ax, grid, label in zip(axes[0], grids, labels, strict=True):
+        im = _draw_maze(ax, maze, grid, lo, hi)
+        ax.set_title(label, fontsize=9)
+    fig.colorbar(im, ax=list(axes[0]), fraction=0.03, pad=0.02, label="return from the start")
+    fig.savefig(out, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return str(out)
