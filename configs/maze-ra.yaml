@@ -9,7 +9,7 @@ arl:
   adversary_horizon: 100
   adversary_episodes: 0
   protagonist_episodes: 20
-  iterations: 50
+  iterations: 200
 protagonist:
   hidden: [64, 64]
   lr: 3.0e-4

@@ -1,6 +1,6 @@
 # ASAC on the paper's continuous maze: a learning adversary for H_A = 100 steps, K_A = K_P = 10.
 # Train with `arl train configs/maze.yaml`. maze-sac.yaml and maze-ra.yaml are the baselines with the
-# same total number of episodes (2 x 10 x iterations).
+# same total number of episodes (2 x 10 x iterations = 4,000, the budget of docs/results.md's table).
 seed: 0
 env:
   id: arl/ContinuousMaze-v0
@@ -10,7 +10,7 @@ arl:
   adversary_horizon: 100
   adversary_episodes: 10
   protagonist_episodes: 10
-  iterations: 50
+  iterations: 200
   # Extensions (docs/algorithm.md; scripts/maze_experiment.py's ASAC-paper turns them off): the adversary
   # holds each action for 10 steps, so its random exploration travels along corridors.
   adversary_action_repeat: 10
