@@ -48,7 +48,7 @@ import numpy as np
 
 from common.keys import ROLES, is_valid_id
 
-SCHEMA_VERSION: Final = 3
+SCHEMA_VERSION: Final = 4
 """The wire schema version. Any change to the wire format (a field added, removed, renamed, retyped or
 given a new meaning) bumps it; a decoder accepts only :data:`SUPPORTED_SCHEMAS`."""
 
@@ -253,6 +253,9 @@ class EpisodeReport:
     """Version of the protagonist policy on its last step."""
     actor_steps: int
     """The actor's cumulative training steps (both roles) including this episode: flow control."""
+    handover: tuple[float, ...] = ()
+    """The observation the protagonist started from (where the adversary left it; the start itself
+    without an adversary), or where the adversary's step ended the task (schema 4; an instrument)."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -581,6 +584,14 @@ def _start(v: Any, limits: Limits) -> StartRepr:
     raise DecodeError("bad_type", f"start: expected a string, an integer or a list of numbers, got {type(v).__name__}")
 
 
+def _float_tuple(v: Any, name: str, limits: Limits) -> tuple[float, ...]:
+    if type(v) is not list:
+        raise DecodeError("bad_type", f"{name}: expected a list of numbers, got {type(v).__name__}")
+    if len(v) > limits.max_start_len:
+        raise DecodeError("too_large", f"{name}: {len(v)} numbers > {limits.max_start_len}")
+    return tuple(_float(x, f"{name}[]") for x in v)
+
+
 def _json_like(v: Any, name: str, depth: int) -> Any:
     t = type(v)
     if v is None or t is bool or t is int or t is str:
@@ -645,6 +656,7 @@ def _decode_episode(o: dict[str, Any], expect: RunShape) -> EpisodeReport:
         adversary_version=_int(o["adversary_version"], "adversary_version"),
         protagonist_version=_int(o["protagonist_version"], "protagonist_version"),
         actor_steps=_int(o["actor_steps"], "actor_steps"),
+        handover=_float_tuple(o["handover"], "handover", expect.limits),
     )
     _check_episode(msg, expect.limits)
     return msg
@@ -830,6 +842,10 @@ def _check_episode(m: EpisodeReport, lim: Limits) -> None:
         raise DecodeError("bad_value", "an episode of no steps")
     _check_finite(m.protagonist_return, "protagonist_return")
     _check_finite(m.adversary_return, "adversary_return")
+    if len(m.handover) > lim.max_start_len:
+        raise DecodeError("too_large", f"handover: {len(m.handover)} numbers > {lim.max_start_len}")
+    for x in m.handover:
+        _check_finite(x, "handover[]")
     start = m.start
     if isinstance(start, str):
         _check_name(start, "start", lim)
@@ -950,8 +966,10 @@ def _to_wire(msg: Message, lim: Limits) -> dict[str, Any]:
             for name in _TRANSITION_ARRAYS:
                 arr = wire[name]
                 wire[name] = _wire_array(arr, _WIRE_DTYPE_OF[arr.dtype])
-        case EpisodeReport() if isinstance(m.start, tuple):
-            wire["start"] = list(m.start)
+        case EpisodeReport():
+            wire["handover"] = list(m.handover)
+            if isinstance(m.start, tuple):
+                wire["start"] = list(m.start)
         case Weights():
             wire["tensors"] = {name: _wire_array(t, "float32") for name, t in m.tensors.items()}
             wire["meta"] = dict(m.meta)
@@ -1020,6 +1038,7 @@ def _norm_episode(msg: EpisodeReport, lim: Limits) -> EpisodeReport:
         adversary_version=_enc_int(msg.adversary_version, "adversary_version"),
         protagonist_version=_enc_int(msg.protagonist_version, "protagonist_version"),
         actor_steps=_enc_int(msg.actor_steps, "actor_steps"),
+        handover=tuple(_enc_float(x, "handover[]") for x in msg.handover),
     )
     _check_episode(m, lim)
     return m

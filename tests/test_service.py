@@ -138,6 +138,13 @@ def test_a_held_and_exploring_adversary_runs_the_same_algorithm_in_the_service(t
     decisions = sum(-(-m["adversary_steps"] // 2) for m in episodes)
     assert ingested["adversary"] == decisions
     assert max(m["adversary_steps"] for m in episodes) == 4 and decisions < sum(m["adversary_steps"] for m in episodes)
+    # the instruments of arl train, recorded by the service too (docs/algorithm.md)
+    assert all(len(m["handover"]) == 2 for m in episodes)
+    evaluations = json.loads((tmp_path / "evaluations.json").read_text())
+    inst = evaluations[-1]["instruments"]
+    assert len(inst["value_protagonist"]) == evaluations[-1]["starts"]
+    assert sum(inst["handover_counts"].values()) == 8  # the counted episodes of the last iteration
+    assert inst["optimum_end_path_steps"] >= 0 and inst["value_version"] >= 1
 
 
 def check_final_evaluation(out: Path) -> None:

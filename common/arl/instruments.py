@@ -123,3 +123,45 @@ def handover_counts(graph: CellGraph, handovers: list[Any]) -> dict[str, int]:
         r, c = graph.cells[nearest_cell(graph, np.asarray(h))]
         counts[f"{r},{c}"] = counts.get(f"{r},{c}", 0) + 1
     return counts
+
+
+def evaluation_instruments(graph: CellGraph | None, value: Any, starts: np.ndarray | None, handovers: list[Any],
+                           adversary_horizon: int, gamma: float, goal_reward: float) -> dict[str, Any]:
+    """The instruments of one evaluation, the same for ``arl train`` and ``arl run``.
+
+    ``value`` maps observations ``(n, obs_dim)`` to ``V_P`` ``(n,)``; ``starts`` are the evaluation starts as
+    observations (None where a task's starts are not states, e.g. reset seeds); ``handovers`` the hand-over
+    states of the training episodes since the previous evaluation (None entries skipped). Without a cell
+    graph only ``V_P`` at the starts is recorded."""
+    out: dict[str, Any] = {} if starts is None else {"value_protagonist": rounded(value(starts))}
+    if graph is None:
+        return out
+    states = [np.asarray(h, dtype=np.float32) for h in handovers if h is not None and len(h)]
+    out["handover_counts"] = handover_counts(graph, states)
+    steps = [graph.path_steps[nearest_cell(graph, h)] for h in states]
+    out["handover_path_steps_mean"] = float(np.mean(steps)) if steps else None
+    out["handover_path_steps_max"] = int(np.max(steps)) if steps else None
+    if adversary_horizon > 0:
+        opt = adversary_optimum(graph, np.asarray(value(graph.centres)).reshape(-1), adversary_horizon, gamma,
+                                goal_reward)
+        out.update({"optimum_value": opt.value, "optimum_end_cell": list(opt.end_cell),
+                    "optimum_end_path_steps": opt.end_path_steps,
+                    "worst_reachable_value": opt.worst_reachable_value,
+                    "worst_reachable_cell": list(opt.worst_reachable_cell)})
+        hv = np.asarray(value(np.stack(states))).reshape(-1) if states else np.array([])
+        out["handover_value_mean"] = float(hv.mean()) if len(hv) else None
+    return out
+
+
+def rounded(values: Any) -> list[float]:
+    """Values as a JSON-friendly list, 4 decimals."""
+    return [round(float(v), 4) for v in np.asarray(values).ravel()]
+
+
+def starts_as_states(starts: list[Any], obs_dim: int) -> np.ndarray | None:
+    """The evaluation starts as an ``(n, obs_dim)`` array of observations, or None where they are not."""
+    try:
+        arr = np.array([np.asarray(s, dtype=np.float32).ravel() for s in starts], dtype=np.float32)
+    except (TypeError, ValueError):
+        return None
+    return arr if arr.ndim == 2 and arr.shape[1] == obs_dim else None

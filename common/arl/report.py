@@ -232,6 +232,7 @@ def compare_returns(run_dirs: list[str | Path], labels: list[str], out: str | Pa
     for ax, grid, label in zip(axes[0], grids, labels, strict=True):
         im = _draw_maze(ax, maze, grid, lo, hi)
         ax.set_title(label, fontsize=9)
+    assert im is not None  # at least one run
     fig.colorbar(im, ax=list(axes[0]), fraction=0.03, pad=0.02, label="return from the start")
     fig.savefig(out, dpi=110, bbox_inches="tight")
     plt.close(fig)

@@ -32,7 +32,7 @@ from common.arl.episode import (
     run_episode,
 )
 from common.arl.evaluate import evaluate, write_figures
-from common.arl.instruments import adversary_optimum, cell_graph, handover_counts, nearest_cell
+from common.arl.instruments import cell_graph, evaluation_instruments, rounded, starts_as_states
 from common.arl.learner import RoleLearner
 from common.arl.relabel import relabel_adversary
 from common.arl.run_config import EvalConfig, RunConfig, load_run_config
@@ -128,30 +128,17 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
     handovers: list[Any] = []  # hand-over states since the last evaluation
 
     def instruments(ev: dict[str, Any]) -> dict[str, Any]:
-        """V_P and V_A at the evaluation starts; on a cell graph the adversary's optimum and hand-overs."""
-        starts = np.array([p["start"] for p in ev["per_start"]], dtype=np.float32).reshape(len(ev["per_start"]), -1)
-        out: dict[str, Any] = {"value_protagonist": _rounded(protagonist.agent.value(starts))}
+        """V_P (and V_A, alphas, entropies) at the evaluation starts; on a cell graph the adversary's
+        optimum and where it handed over (:func:`common.arl.instruments.evaluation_instruments`)."""
+        starts = starts_as_states([p["start"] for p in ev["per_start"]], obs_dim)
+        out = evaluation_instruments(graph, protagonist.agent.value, starts, handovers, arl.adversary_horizon,
+                                     cfg.adversary.gamma, goal_reward)
         for role, learner in learners.items():
             out[f"{role}/alpha"] = float(learner.agent.log_alpha.detach().exp())
             if "entropy" in learner.last_losses:
                 out[f"{role}/entropy"] = learner.last_losses["entropy"]
-        if ADVERSARY in learners:
-            out["value_adversary"] = _rounded(learners[ADVERSARY].agent.value(starts))
-        if graph is not None:
-            out["handover_counts"] = handover_counts(graph, handovers)
-            steps = [graph.path_steps[nearest_cell(graph, np.asarray(h))] for h in handovers if h is not None]
-            out["handover_path_steps_mean"] = float(np.mean(steps)) if steps else None
-            out["handover_path_steps_max"] = int(np.max(steps)) if steps else None
-            if arl.adversary_horizon > 0:
-                v = protagonist.agent.value(graph.centres)
-                opt = adversary_optimum(graph, v, arl.adversary_horizon, cfg.adversary.gamma, goal_reward)
-                out.update({"optimum_value": opt.value, "optimum_end_cell": list(opt.end_cell),
-                            "optimum_end_path_steps": opt.end_path_steps,
-                            "worst_reachable_value": opt.worst_reachable_value,
-                            "worst_reachable_cell": list(opt.worst_reachable_cell)})
-                hv = [float(protagonist.agent.value(np.asarray(h, dtype=np.float32)[None])[0])
-                      for h in handovers if h is not None]
-                out["handover_value_mean"] = float(np.mean(hv)) if hv else None
+        if ADVERSARY in learners and starts is not None:
+            out["value_adversary"] = rounded(learners[ADVERSARY].agent.value(starts))
         handovers.clear()
         return out
 
@@ -216,6 +203,3 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
               f"{len(final['per_start'])} test starts {final['success_rate']:.2f}; results in {run_dir}")
     return TrainResult(summary, protagonist.agent, learners[ADVERSARY].agent if ADVERSARY in learners else None)
 
-
-def _rounded(values: np.ndarray) -> list[float]:
-    return [round(float(v), 4) for v in np.asarray(values).ravel()]

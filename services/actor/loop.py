@@ -32,7 +32,7 @@ import gymnasium as gym
 import numpy as np
 import zenoh
 
-from common.arl.episode import ADVERSARY, PROTAGONIST, explore, random_policy, run_episode
+from common.arl.episode import ADVERSARY, PROTAGONIST, EpisodeResult, explore, random_policy, run_episode
 from common.envs.factory import make_env
 from common.envs.starts import eval_starts
 from common.keys import RunKeys
@@ -432,7 +432,7 @@ def run(args: ServiceArgs) -> int:
                     protagonist_return=result.protagonist_return, adversary_return=0.0, success=result.success,
                     terminated=result.terminated, adversary_steps=0,
                     protagonist_steps=result.protagonist_steps, adversary_version=0,
-                    protagonist_version=slot.version, actor_steps=shared.steps)
+                    protagonist_version=slot.version, actor_steps=shared.steps, handover=_handover(result))
                 with send_lock:
                     episodes_pub.put(encode(report, shape.limits))
                 with shared.lock:
@@ -494,7 +494,7 @@ def run(args: ServiceArgs) -> int:
                         adversary_steps=result.adversary_steps, protagonist_steps=result.protagonist_steps,
                         adversary_version=current["last_version"][ADVERSARY],
                         protagonist_version=current["last_version"][PROTAGONIST],
-                        actor_steps=total_steps)
+                        actor_steps=total_steps, handover=_handover(result))
                     with send_lock:
                         episodes_pub.put(encode(report, shape.limits))
                     with shared.lock:
@@ -536,6 +536,11 @@ class RewardTap(gym.Wrapper):
         out = self.env.step(action)
         self.returns[self.role] += float(out[1])
         return out
+
+
+def _handover(result: EpisodeResult) -> tuple[float, ...]:
+    """The report's hand-over state: where the protagonist took over (or the adversary ended the task)."""
+    return () if result.handover is None else tuple(float(x) for x in np.asarray(result.handover).ravel())
 
 
 def _done(shared: Shared) -> bool:

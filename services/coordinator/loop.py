@@ -48,6 +48,7 @@ import yaml
 import zenoh
 
 from common.arl.evaluate import write_figures
+from common.arl.instruments import cell_graph, evaluation_instruments, starts_as_states
 from common.arl.schedule import ADVERSARY, DONE, PROTAGONIST, PhaseClock
 from common.atomic import atomic_write
 from common.config import to_dict
@@ -65,6 +66,7 @@ from common.messages import (
     decode_or_drop,
     encode,
 )
+from common.sac.numpy_policy import NumpyValue
 from common.service_config import run_shape
 from common.zenoh_session import open_session
 from services.coordinator.evaluation import EVALUATION, EvalRound
@@ -116,6 +118,8 @@ def run(args: ServiceArgs) -> int:
     bound_lock = threading.Lock()
     ticket_view: dict[str, Any] = {"now": (0, "adversary", {})}  # what the queryable answers (swapped whole)
     eval_env = make_env(cfg.env, render_mode="rgb_array")  # its starts, and the figures
+    graph = cell_graph(eval_env)  # the instruments' cell graph, where the task has one (the maze)
+    handovers: list[tuple[float, ...]] = []  # of the counted training episodes since the last evaluation
     eval_rounds = 0
     active: EvalRound | None = None  # the evaluation round being run, if any
     if state_path.is_file():
@@ -466,7 +470,10 @@ def run(args: ServiceArgs) -> int:
                        phase=r.phase, counted=counted, protagonist_return=r.protagonist_return,
                        adversary_return=r.adversary_return, success=r.success,
                        adversary_steps=r.adversary_steps, protagonist_steps=r.protagonist_steps,
-                       adversary_version=r.adversary_version, protagonist_version=r.protagonist_version)
+                       adversary_version=r.adversary_version, protagonist_version=r.protagonist_version,
+                       handover=list(r.handover))
+                if counted:
+                    handovers.append(r.handover)
                 if counted and clock.record(r.iteration, r.phase):
                     changed = True
                     issued.clear()  # tickets are per (iteration, phase)
@@ -495,6 +502,21 @@ def run(args: ServiceArgs) -> int:
                 active = EvalRound(eval_rounds, clock.iteration, clock.done, eval_starts(eval_env))
                 opened.update(since=time.monotonic(), after_time=time.time())
 
+        def instruments() -> dict[str, Any]:
+            """The evaluation's instruments from the ``V_P`` held (docs/algorithm.md): the same function as
+            ``arl train``'s; the adversary's own ``V_A`` and entropies are its learner's, not sent here."""
+            held = weights.get(keys.value(PROTAGONIST))
+            if held is None:
+                handovers.clear()
+                return {}
+            value = NumpyValue(held[2].tensors)
+            starts = starts_as_states(list(eval_starts(eval_env)), obs_dim)
+            out = evaluation_instruments(graph, value, starts, list(handovers), arl.adversary_horizon,
+                                         cfg.adversary.gamma, float(cfg.env.kwargs.get("goal_reward", 1.0)))
+            out["value_version"] = held[0]
+            handovers.clear()
+            return out
+
         def handed_over(since_wall: float) -> bool:
             """The protagonist learner owes nothing and the coordinator holds the version it reports."""
             st = learner_status.get("learner_protagonist")
@@ -521,6 +543,7 @@ def run(args: ServiceArgs) -> int:
             if active.complete:
                 ev = active.summary()
                 ev["time"] = time.time()
+                ev["instruments"] = instruments()
                 evaluations.append(ev)
                 write_json_atomic(run_dir / "evaluations.json", evaluations)  # here, not in the state: it grows
                 last_eval = ev
