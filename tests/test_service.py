@@ -145,6 +145,10 @@ def test_a_held_and_exploring_adversary_runs_the_same_algorithm_in_the_service(t
     assert len(inst["value_protagonist"]) == evaluations[-1]["starts"]
     assert sum(inst["handover_counts"].values()) == 8  # the counted episodes of the last iteration
     assert inst["optimum_end_path_steps"] >= 0 and inst["value_version"] >= 1
+    assert inst["protagonist/alpha"] > 0 and "protagonist/entropy" in inst  # from the learners' status
+    # the adversary's alpha is there once its learner has updated (here it has at most 24 transitions in its own
+    # phases, fewer than its learning_starts of 32, so it has not)
+    assert ("adversary/alpha" in inst) == (learner_counters(tmp_path, "adversary")["updates"] > 0)
 
 
 def check_final_evaluation(out: Path) -> None:

@@ -504,7 +504,8 @@ def run(args: ServiceArgs) -> int:
 
         def instruments() -> dict[str, Any]:
             """The evaluation's instruments from the ``V_P`` held (docs/algorithm.md): the same function as
-            ``arl train``'s; the adversary's own ``V_A`` and entropies are its learner's, not sent here."""
+            ``arl train``'s, and each learner's alpha and entropy from its last status; the adversary's own
+            ``V_A`` is not sent to the coordinator, so it is not here."""
             held = weights.get(keys.value(PROTAGONIST))
             if held is None:
                 handovers.clear()
@@ -514,6 +515,13 @@ def run(args: ServiceArgs) -> int:
             out = evaluation_instruments(graph, value, starts, list(handovers), arl.adversary_horizon,
                                          cfg.adversary.gamma, float(cfg.env.kwargs.get("goal_reward", 1.0)))
             out["value_version"] = held[0]
+            for name in learners:  # each learner's last entropy weight and entropy, from its status
+                st = learner_status.get(name)
+                losses = st.info.get("losses", {}) if st is not None else {}
+                role = name.removeprefix("learner_")
+                for key in ("alpha", "entropy"):
+                    if isinstance(losses.get(key), (int, float)):
+                        out[f"{role}/{key}"] = float(losses[key])
             handovers.clear()
             return out
 
