@@ -25,7 +25,7 @@ def _graph(layout):
 def test_the_cell_graph_of_a_maze_and_none_for_other_tasks():
     g = _graph(CORRIDOR)
     assert g.cells == ((1, 1), (1, 2), (1, 3), (1, 4), (1, 5))
-    assert g.goal == 0 and g.reset == 1 and g.path_steps == (0, 1, 2, 3, 4)
+    assert g.goal == 0 and g.reset == 1 and g.path_steps == (0, 1, 2, 3, 4) and g.goal_reward == 1.0
     assert g.neighbours[0] == (1,) and sorted(g.neighbours[2]) == [1, 3]
     np.testing.assert_allclose(g.centres[4], [5.5, 1.5])
     pendulum = make_env(EnvConfig(id="Pendulum-v1", horizon=200, train_seeds=[0], eval_seeds=[1]))
@@ -36,12 +36,12 @@ def test_the_optimum_walks_to_the_worst_cell_and_stays_there():
     g = _graph(CORRIDOR)
     values = np.array([0.0, 0.5, -1.0, -3.0, -2.0])  # V_P: worst at (1,4), three moves out
     gamma = 0.9
-    opt = adversary_optimum(g, values, horizon=4, gamma=gamma, goal_reward=1.0)
+    opt = adversary_optimum(g, values, horizon=4, gamma=gamma)
     # moves: (1,2) -> (1,3) -> (1,4) -> stay: rewards -V_P = 1, 3, 3 (the first move is out of the reset cell)
     assert opt.value == pytest.approx(1.0 + gamma * 3.0 + gamma**2 * 3.0 + gamma**3 * 3.0)
     assert opt.end_cell == (1, 4) and opt.end_path_steps == 3
     assert opt.worst_reachable_value == -3.0 and opt.worst_reachable_cell == (1, 4)
-    short = adversary_optimum(g, values, horizon=1, gamma=gamma, goal_reward=1.0)
+    short = adversary_optimum(g, values, horizon=1, gamma=gamma)
     assert short.end_cell == (1, 3) and short.worst_reachable_cell == (1, 3)  # only one move away
 
 
@@ -49,7 +49,7 @@ def test_the_goal_pays_minus_r_per_step_left_so_the_optimum_avoids_it_unless_sta
     g = _graph(CORRIDOR)
     # V_P far above the success reward next to the goal: entering it (-1 per step left) beats staying
     values = np.array([0.0, 5.0, 5.0, 5.0, 5.0])
-    opt = adversary_optimum(g, values, horizon=3, gamma=1.0, goal_reward=1.0)
+    opt = adversary_optimum(g, values, horizon=3, gamma=1.0)
     assert opt.value == pytest.approx(-3.0) and opt.end_cell == (1, 2)  # the last cell before the goal
 
 
@@ -80,7 +80,7 @@ def test_arl_train_records_hand_overs_and_instruments_and_arl_report_draws_them(
     starts = [tuple(int(x) for x in np.floor(p["start"][::-1])) for p in evaluations[-1]["per_start"]]
     by_cell = dict(zip(starts, inst["value_protagonist"], strict=True))
     values = np.array([by_cell.get(cell, 0.0) for cell in graph.cells])
-    again = adversary_optimum(graph, values, cfg["arl"]["adversary_horizon"], cfg["adversary"]["gamma"], 1.0)
+    again = adversary_optimum(graph, values, cfg["arl"]["adversary_horizon"], cfg["adversary"]["gamma"])
     assert inst["optimum_value"] == pytest.approx(again.value, abs=1e-3)
     assert inst["worst_reachable_value"] == pytest.approx(min(inst["value_protagonist"]), abs=1e-3)
     assert inst["adversary/alpha"] > 0 and inst["protagonist/alpha"] > 0

@@ -7,6 +7,8 @@ from typing import Literal
 
 import numpy as np
 
+from common.arl.schedule import PROTAGONIST
+
 
 @dataclass
 class ARLConfig:
@@ -104,7 +106,7 @@ class ARLConfig:
     def random_adversary_episode(self, phase: str, rng: np.random.Generator) -> bool:
         """Whether this episode's adversary is the random one (``adversary_random_share``); no draw when
         the share is 0, so runs without it keep their random streams."""
-        if self.adversary_random_share <= 0.0 or phase != "protagonist":
+        if self.adversary_random_share <= 0.0 or phase != PROTAGONIST:
             return False
         return bool(rng.random() < self.adversary_random_share)
 

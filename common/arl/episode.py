@@ -179,8 +179,6 @@ def run_episode(
         if terminated:
             return EpisodeResult(start, adv_steps, 0, adv_return, 0.0, False, True, np.array(obs, copy=True),
                                  terminated=True, truncated=False)
-        if truncated and not last:
-            raise RuntimeError("the env truncated during the adversary's steps; its horizon is too short")
 
     if adversary_horizon > 0:
         obs, _ = env.reset(options={"start": CURRENT})

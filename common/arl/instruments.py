@@ -32,6 +32,8 @@ class CellGraph:
     reset: int
     path_steps: tuple[int, ...]
     """Unit moves from each cell to the goal along a shortest path."""
+    goal_reward: float
+    """The task's reward for reaching the goal (the adversary's terminal rule scales with it)."""
 
 
 def cell_graph(env: Any) -> CellGraph | None:
@@ -49,7 +51,8 @@ def cell_graph(env: Any) -> CellGraph | None:
         for r, c in cells)
     centres = np.array([(c + 0.5, r + 0.5) for r, c in cells], dtype=np.float32)
     return CellGraph(cells, centres, neighbours, index[layout.goal], index[layout.reset],
-                     tuple(layout.path_steps[cell] for cell in cells))
+                     tuple(layout.path_steps[cell] for cell in cells),
+                     float(env.get_wrapper_attr("config").goal_reward))
 
 
 @dataclass
@@ -65,12 +68,11 @@ class Optimum:
     worst_reachable_cell: tuple[int, int]
 
 
-def adversary_optimum(graph: CellGraph, values: np.ndarray, horizon: int, gamma: float,
-                      goal_reward: float) -> Optimum:
+def adversary_optimum(graph: CellGraph, values: np.ndarray, horizon: int, gamma: float) -> Optimum:
     """Solve the adversary's objective exactly on ``graph`` by dynamic programming.
 
     ``values`` is ``V_P`` at each cell's centre. A move into the goal ends the episode with the adversary's
-    terminal reward for a success (``-goal_reward`` per step left, this one included), as in
+    terminal reward for a success (``-graph.goal_reward`` per step left, this one included), as in
     :func:`common.arl.episode.adversary_terminal_reward`.
     """
     n = len(graph.cells)
@@ -85,7 +87,7 @@ def adversary_optimum(graph: CellGraph, values: np.ndarray, horizon: int, gamma:
                 continue
             for j in (i, *graph.neighbours[i]):
                 if j == graph.goal:
-                    q = -goal_reward * steps_left
+                    q = -graph.goal_reward * steps_left
                 else:
                     q = reward[j] + gamma * future[j]
                 if q > best[i]:
@@ -126,7 +128,7 @@ def handover_counts(graph: CellGraph, handovers: list[Any]) -> dict[str, int]:
 
 
 def evaluation_instruments(graph: CellGraph | None, value: Any, starts: np.ndarray | None, handovers: list[Any],
-                           adversary_horizon: int, gamma: float, goal_reward: float) -> dict[str, Any]:
+                           adversary_horizon: int, gamma: float) -> dict[str, Any]:
     """The instruments of one evaluation, the same for ``arl train`` and ``arl run``.
 
     ``value`` maps observations ``(n, obs_dim)`` to ``V_P`` ``(n,)``; ``starts`` are the evaluation starts as
@@ -142,8 +144,7 @@ def evaluation_instruments(graph: CellGraph | None, value: Any, starts: np.ndarr
     out["handover_path_steps_mean"] = float(np.mean(steps)) if steps else None
     out["handover_path_steps_max"] = int(np.max(steps)) if steps else None
     if adversary_horizon > 0:
-        opt = adversary_optimum(graph, np.asarray(value(graph.centres)).reshape(-1), adversary_horizon, gamma,
-                                goal_reward)
+        opt = adversary_optimum(graph, np.asarray(value(graph.centres)).reshape(-1), adversary_horizon, gamma)
         out.update({"optimum_value": opt.value, "optimum_end_cell": list(opt.end_cell),
                     "optimum_end_path_steps": opt.end_path_steps,
                     "worst_reachable_value": opt.worst_reachable_value,

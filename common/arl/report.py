@@ -23,7 +23,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 
 def _evaluations(run_dir: Path) -> list[dict[str, Any]]:
@@ -42,14 +41,10 @@ def _evaluations(run_dir: Path) -> list[dict[str, Any]]:
 
 def _maze(run_dir: Path) -> Any:
     """The run's env if it is a maze (it can draw cells), else None."""
-    from common.arl.run_config import RunConfig
-    from common.config import parse
     from common.envs.factory import make_env
+    from common.service_config import load_service_config
 
-    data = yaml.safe_load((run_dir / "config.yaml").read_text())
-    data.pop("service", None)
-    cfg = parse(RunConfig, data, source=str(run_dir / "config.yaml"))
-    env = make_env(cfg.env)
+    env = make_env(load_service_config(run_dir / "config.yaml", []).env)
     try:
         env.get_wrapper_attr("layout")
     except AttributeError:

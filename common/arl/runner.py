@@ -124,7 +124,6 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
         return learners[ADVERSARY].updates if ADVERSARY in learners else 0
 
     graph = cell_graph(env)
-    goal_reward = float(getattr(cfg.env, "kwargs", {}).get("goal_reward", 1.0))
     handovers: list[Any] = []  # hand-over states since the last evaluation
 
     def instruments(ev: dict[str, Any]) -> dict[str, Any]:
@@ -132,7 +131,7 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
         optimum and where it handed over (:func:`common.arl.instruments.evaluation_instruments`)."""
         starts = starts_as_states([p["start"] for p in ev["per_start"]], obs_dim)
         out = evaluation_instruments(graph, protagonist.agent.value, starts, handovers, arl.adversary_horizon,
-                                     cfg.adversary.gamma, goal_reward)
+                                     cfg.adversary.gamma)
         for role, learner in learners.items():
             out[f"{role}/alpha"] = float(learner.agent.log_alpha.detach().exp())
             if "entropy" in learner.last_losses:

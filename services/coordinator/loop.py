@@ -513,7 +513,7 @@ def run(args: ServiceArgs) -> int:
             value = NumpyValue(held[2].tensors)
             starts = starts_as_states(list(eval_starts(eval_env)), obs_dim)
             out = evaluation_instruments(graph, value, starts, list(handovers), arl.adversary_horizon,
-                                         cfg.adversary.gamma, float(cfg.env.kwargs.get("goal_reward", 1.0)))
+                                         cfg.adversary.gamma)
             out["value_version"] = held[0]
             for name in learners:  # each learner's last entropy weight and entropy, from its status
                 st = learner_status.get(name)
