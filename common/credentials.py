@@ -139,7 +139,8 @@ def permissions(run_id: str) -> dict[str, dict[str, list[str]]]:
         },
         "actor": {
             "publish": [f"{k.prefix}/transitions/*/*", k.episodes_sub()],
-            "receive": [k.phase, k.weights_sub()],
+            # the learners' status: what their checkpoints hold (services/actor/retain.py)
+            "receive": [k.phase, k.weights_sub(), *(k.status_sub(name) for name in learners)],
             "query": [k.phase, k.weights_sub(), k.tickets_sub(), k.status_sub("actor")],
             "serve": [k.status_sub("actor")],
             "token": [k.alive_sub("actor")],
@@ -158,7 +159,8 @@ def permissions(run_id: str) -> dict[str, dict[str, list[str]]]:
         out[name] = {
             "publish": [k.weights(role), k.value(role), k.status_sub(name)],
             "receive": [k.transitions_sub(role), k.phase, *([k.value("protagonist")] if role == "adversary" else [])],
-            "query": [k.phase, k.status_sub(name), *([k.value("protagonist")] if role == "adversary" else [])],
+            "query": [k.phase, k.weights(role), k.status_sub(name),
+                      *([k.value("protagonist")] if role == "adversary" else [])],
             "serve": [k.status_sub(name)],
             "token": [k.alive_sub(name)],
             "watch": [],

@@ -177,6 +177,19 @@ class RunShape:
 # --------------------------------------------------------------------------------------------------
 # Messages
 # --------------------------------------------------------------------------------------------------
+SEQ_EPOCH_SHIFT: Final = 32
+"""A batch's ``seq`` is ``epoch << SEQ_EPOCH_SHIFT`` plus the batch's number within its process."""
+SEQ_EPOCH_ORIGIN: Final = 1_767_225_600
+"""2026-01-01T00:00:00Z: epochs are whole seconds since then."""
+
+
+def seq_start(now: float) -> int:
+    """The first ``seq`` of an actor process started at Unix time ``now``: a process started later under the
+    same actor id (a restart) never reuses a seq of an earlier one, so learners that remember what they
+    ingested (``duplicate``) keep taking its batches."""
+    return max(0, int(now) - SEQ_EPOCH_ORIGIN) << SEQ_EPOCH_SHIFT
+
+
 @dataclass(frozen=True, slots=True, kw_only=True, eq=False)
 class TransitionBatch:
     """``n`` consecutive-or-not transitions of one role from one actor, with their provenance.
@@ -190,7 +203,9 @@ class TransitionBatch:
     role: Role
     actor_id: str
     seq: int
-    """Batch counter of this actor and role, from 0; a gap tells the learner batches were lost."""
+    """Batch counter of this actor process and role: the high bits (``seq >> SEQ_EPOCH_SHIFT``) are the
+    process's epoch (:func:`seq_start`), the low bits count batches from 0, +1 each. A gap tells the
+    learner batches were lost; a new epoch is a new process under the same actor id."""
     iteration: int
     """The iteration announced when these steps were taken."""
     phase: Phase

@@ -45,7 +45,17 @@ class ServiceConfig:
     checkpoint_every_updates:
         A learner writes its checkpoint every this many updates (and at exit).
     checkpoint_replay:
-        Whether learner checkpoints include the replay buffer (needed to resume training exactly).
+        Whether learner checkpoints include the replay buffer (needed to resume training exactly, and for
+        a restarted learner to lose nothing: without it no batch is ever durable).
+    retain_batches:
+        Transition batches each actor keeps per role after sending them, until its learner's newest
+        checkpoint set holds them; a learner that restarts from that set gets them again, so it loses
+        nothing it had ingested (services/actor/retain.py). 0: keep none. A batch pushed out before it was
+        durable is counted in the actor's status (``retain_overflow``): make it larger than the batches
+        sent between two checkpoints (``checkpoint_every_updates``).
+    max_restarts:
+        How many times ``arl run`` starts again a service process that died (non-zero exit or a signal)
+        before the run finished, per process; 0: never (the run goes on without it, or stops).
     batch_transitions:
         Most transitions in one batch message (an actor also sends at the end of each episode, at every
         phase change and before it waits for credits).
@@ -74,6 +84,8 @@ class ServiceConfig:
     weights_every_updates: int = 50
     checkpoint_every_updates: int = 5000
     checkpoint_replay: bool = True
+    retain_batches: int = 1024
+    max_restarts: int = 3
     batch_transitions: int = 256
     status_every_s: float = 0.1
     linger_s: float = 1.0
@@ -93,6 +105,9 @@ class ServiceConfig:
                 errors.append(f"{name}: must be at least 1, got {getattr(self, name)}")
         if self.batch_transitions > DEFAULT_LIMITS.max_batch:
             errors.append(f"batch_transitions: at most {DEFAULT_LIMITS.max_batch}")
+        for name in ("retain_batches", "max_restarts"):
+            if getattr(self, name) < 0:
+                errors.append(f"{name}: must be 0 or more, got {getattr(self, name)}")
         if self.max_staleness_versions < 0:
             errors.append(f"max_staleness_versions: must be 0 (off) or more, got {self.max_staleness_versions}")
         if self.max_lag_steps < 0:

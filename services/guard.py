@@ -19,7 +19,7 @@ import threading
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, Final
 
-from common.messages import DropCounter, PhaseAnnouncement, Weights
+from common.messages import SEQ_EPOCH_SHIFT, DropCounter, PhaseAnnouncement, Weights
 
 MAX_SEQ_JUMP: Final = 10_000
 """Largest ``seq`` step ahead believed without asking the coordinator (~15 min of 10 Hz heartbeats)."""
@@ -127,14 +127,60 @@ def _reason(msg: PhaseAnnouncement) -> str:
 
 
 class SeqSeen:
-    """Transitions batches already ingested, by ``(actor_id, seq)`` (the role is the learner's own)."""
+    """Transitions batches already ingested, by ``(actor_id, seq)`` (the role is the learner's own).
+
+    Each actor process is a stream of its own, its epoch (``seq >> SEQ_EPOCH_SHIFT``, messages.seq_start):
+    :meth:`holes` and :meth:`watermarks` are per stream, so an actor restarted under the same id starts a
+    new one instead of looking like a replay of the old.
+    """
 
     def __init__(self) -> None:
         self.seen: dict[str, set[int]] = {}
+        self._top: dict[tuple[str, int], int] = {}
+        self._count: dict[tuple[str, int], int] = {}
+        self._prefix: dict[tuple[str, int], int] = {}
 
     def first_time(self, actor_id: str, seq: int) -> bool:
         seen = self.seen.setdefault(actor_id, set())
         if seq in seen:
             return False
         seen.add(seq)
+        stream = (actor_id, seq >> SEQ_EPOCH_SHIFT)
+        self._top[stream] = max(seq, self._top.get(stream, -1))
+        self._count[stream] = self._count.get(stream, 0) + 1
         return True
+
+    def holes(self) -> int:
+        """Batches not (yet) seen below the newest one seen, over all streams: lost in transit, or still to come."""
+        return sum(top - (epoch << SEQ_EPOCH_SHIFT) + 1 - self._count[(actor, epoch)]
+                   for (actor, epoch), top in self._top.items())
+
+    def watermarks(self) -> dict[str, int]:
+        """Per actor, in its newest stream, the highest seq with every seq of the stream up to it seen
+        (one below the stream's first seq when not even that one was)."""
+        newest: dict[str, int] = {}
+        for actor, epoch in self._top:
+            newest[actor] = max(epoch, newest.get(actor, epoch))
+        out = {}
+        for actor, epoch in newest.items():
+            stream = (actor, epoch)
+            w = self._prefix.get(stream, (epoch << SEQ_EPOCH_SHIFT) - 1)
+            seen = self.seen[actor]
+            while w + 1 in seen:
+                w += 1
+            self._prefix[stream] = out[actor] = w
+        return out
+
+    def to_json(self) -> dict[str, list[int]]:
+        """What a learner checkpoints, so that a batch ingested before a restart is still a duplicate after."""
+        return {actor: sorted(seqs) for actor, seqs in self.seen.items()}
+
+    @classmethod
+    def from_json(cls, data: Any) -> SeqSeen:
+        seen = cls()
+        if not isinstance(data, dict):
+            raise ValueError(f"checkpointed seen batches: a mapping of actor id to seqs, not {type(data).__name__}")
+        for actor, seqs in data.items():
+            for seq in seqs:
+                seen.first_time(str(actor), int(seq))
+        return seen

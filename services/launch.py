@@ -43,6 +43,9 @@ class Child:
     name: str
     process: subprocess.Popen[bytes]
     log: IO[bytes]
+    module: str = ""
+    argv: tuple[str, ...] = ()
+    restarts: int = 0
 
 
 def _free_port() -> int:
@@ -61,15 +64,26 @@ def _wait_port(port: int, timeout_s: float) -> bool:
     return False
 
 
-def _start(name: str, module: str, argv: list[str], logs: Path) -> Child:
-    log = (logs / f"{name}.log").open("wb")
+def _start(name: str, module: str, argv: list[str], logs: Path, mode: str = "wb") -> Child:
+    log = (logs / f"{name}.log").open(mode)
     path = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH", "")) if p)
     # PARENT_PID_ENV: the service stops (SIGTERM) when this launcher dies, even by SIGKILL.
     env = {**os.environ, "PYTHONPATH": path, "PYTHONUNBUFFERED": "1", PARENT_PID_ENV: str(os.getpid())}
     # A new session: the terminal's Ctrl-C reaches only this launcher, which stops the services in order.
     process = subprocess.Popen([sys.executable, "-m", module, *argv], stdout=log, stderr=subprocess.STDOUT,
                                cwd=os.getcwd(), env=env, start_new_session=True)
-    return Child(name, process, log)
+    return Child(name, process, log, module, tuple(argv))
+
+
+def _restart(child: Child, logs: Path) -> None:
+    """Start a service that died again, in place, its log appended to (it resumes from its own files)."""
+    child.log.close()
+    again = _start(child.name, child.module, list(child.argv), logs, mode="ab")
+    child.process, child.log, child.restarts = again.process, again.log, child.restarts + 1
+
+
+def _crashed(child: Child) -> bool:
+    return child.process.poll() is not None and child.process.returncode != 0
 
 
 def _stop(children: list[Child], timeout_s: float = STOP_TIMEOUT_S) -> None:
@@ -107,6 +121,13 @@ def _progress_line(st: Status) -> str:
             f"actors {int(c['actors'])}  {c['transitions_per_s']:7.0f} transitions/s  "
             f"{c['updates_per_s']:6.0f} updates/s  staleness {c['staleness_mean']:.1f}  "
             f"backlog {backlog:.0f}  eval {eval_text}")
+
+
+def metric_restart(run_dir: Path, child: Child, code: int | None) -> None:
+    """A restart is a line of the launcher's own ``restarts.jsonl`` (the run's metrics are the coordinator's)."""
+    with (run_dir / "restarts.jsonl").open("a") as f:
+        f.write(json.dumps({"time": time.time(), "service": child.name, "exit_code": code,
+                            "restart": child.restarts}) + "\n")
 
 
 def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: str | Path | None = None,
@@ -157,11 +178,23 @@ def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: st
         with open_session(svc.zenoh_client([ep], "observer")) as session:
             keys = RunKeys(svc.run_id)
             last_line = 0.0
-            while coordinator.process.poll() is None:
+            while True:
+                # The supervisor: a service that died before the run finished starts again (at most
+                # service.max_restarts times each) and resumes from its checkpoint or state file.
                 for c in children:
-                    if c.process.poll() is not None and c.name not in reported:
+                    if c.name in reported or c.process.poll() is None:
+                        continue
+                    finished = c is not coordinator and coordinator.process.poll() is not None
+                    if _crashed(c) and c.restarts < svc.max_restarts and not finished:
+                        code = c.process.returncode
+                        _restart(c, logs)
+                        say(f"  {c.name} exited with {code}: started again ({c.restarts}/{svc.max_restarts})")
+                        metric_restart(run_dir, c, code)
+                    elif c is not coordinator:
                         reported.add(c.name)
                         say(f"  {c.name} exited with {c.process.returncode}")
+                if coordinator.process.poll() is not None:
+                    break
                 if not quiet and time.monotonic() - last_line > 1.0:
                     last_line = time.monotonic()
                     for st in query_status(session, keys, "coordinator", timeout_s=0.5):

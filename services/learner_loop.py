@@ -11,7 +11,8 @@ queue; everything else happens in :func:`run`'s loop, which reads top to bottom:
 3. publish the policy (and, for the protagonist, ``V_P``) every ``weights_every_updates`` updates, and
    once more when nothing is owed any more and the phase is over: the hand-over of the final version;
 4. publish the status (counters the coordinator's flow control reads: ``ingested``, ``backlog``) and
-   write checkpoints atomically, every ``checkpoint_every_updates`` and at exit.
+   write a checkpoint set (:mod:`common.checkpoint_set`: weights, optimiser, replay, counters and the
+   batches seen per actor, of one moment, switched atomically) every ``checkpoint_every_updates`` and at exit.
 
 The adversary's rewards are relabelled at sampling with the latest ``V_P`` received
 (:func:`common.arl.relabel.relabel_adversary`); until one has arrived it owes but does not update.
@@ -23,14 +24,18 @@ from __future__ import annotations
 import json
 import os
 import queue
+import secrets
 import threading
 import time
+from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zenoh
 
 from common.arl.relabel import relabel_adversary
+from common.checkpoint_set import latest_set, write_set
 from common.keys import RunKeys
 from common.messages import (
     DropCounter,
@@ -75,24 +80,27 @@ def run(args: ServiceArgs, role: str) -> int:
     counters: dict[str, Any] = {"ingested": 0, "ingested_own_phase": 0, "learned_transitions": 0, "updates": 0,
                                 "version": 0, "value_version": 0, "batches": 0, "seq_gaps": 0}
     owed = 0.0
-    if (ckpt_dir / "learner.json").is_file():  # resume
-        saved = json.loads((ckpt_dir / "learner.json").read_text())
-        agent.load_checkpoint(ckpt_dir / "agent.npz")
-        if (ckpt_dir / "replay.npz").is_file():
-            buffer = ReplayBuffer.load(ckpt_dir / "replay.npz")
+    replays = SeqSeen()
+    durable: dict[str, int] = {}  # per actor: what the newest checkpoint set holds (SeqSeen.watermarks)
+    incarnation = secrets.token_hex(8)  # new at every start: actors see a restart by it
+    if (found := latest_set(ckpt_dir)) is not None:  # resume from the newest intact set, all of it
+        saved = json.loads(found.file("learner.json").read_text())
+        agent.load_checkpoint(found.file("agent.npz"))
+        if found.has("replay.npz"):
+            buffer = ReplayBuffer.load(found.file("replay.npz"))
         counters.update(saved["counters"])
         owed = float(saved["owed"])
-        say(f"resumed from {ckpt_dir}: {counters['updates']} updates, version {counters['version']}")
+        replays = SeqSeen.from_json(saved.get("seen", {}))
+        durable.update(replays.watermarks())
+        say(f"resumed from {found.path}: {counters['updates']} updates, version {counters['version']}")
 
     drops = DropCounter()
     gate = PhaseGate(drops)
     nets = network_shapes(cfg, obs_dim, act_dim)
     admitted: set[str] = set()  # actors named in the coordinator's credits (ever): the only ones ingested
-    replays = SeqSeen()
     inbox: queue.Queue[TransitionBatch] = queue.Queue()
     latest: dict[str, Any] = {"phase": None, "value": None, "value_version": -1}
     staleness: list[int] = []
-    last_seq: dict[str, int] = {}
     publish_lock = threading.Lock()
     # Read by status(), which answers queries from the moment its queryable is declared (before the loop).
     rates = {"updates": 0.0, "ingest": 0.0}
@@ -150,7 +158,12 @@ def run(args: ServiceArgs, role: str) -> int:
                                     "staleness_mean": float(np.mean(staleness)) if staleness else 0.0,
                                     "staleness_max": int(max(staleness)) if staleness else 0},
                           dropped=drops.snapshot(),
-                          info={"pid": os.getpid(), "role": role, "losses": dict(agent_losses)})
+                          info={"pid": os.getpid(), "role": role, "losses": dict(agent_losses),
+                                "incarnation": incarnation,
+                                # per actor, the last batch seq its newest checkpoint set holds (with every
+                                # one before it): actors keep what is above it, and send it again when the
+                                # incarnation changes (services/actor/retain.py)
+                                **({"durable": dict(durable)} if svc.checkpoint_replay else {})})
 
         def on_status_query(query: zenoh.Query) -> None:
             query.reply(keys.status(service, pid), encode(status(), shape.limits))
@@ -181,12 +194,28 @@ def run(args: ServiceArgs, role: str) -> int:
                                                  meta={"activation": "relu"}), shape.limits))
 
         def checkpoint() -> None:
-            agent.save_checkpoint(ckpt_dir / "agent.npz")
+            # One set: weights + optimiser, replay, counters, and what was ingested from whom, of one moment.
+            learner = {"counters": counters, "owed": owed, "time": time.time(), "seen": replays.to_json()}
+            writers: dict[str, Callable[[Path], None]] = {
+                "agent.npz": agent.save_checkpoint,
+                "learner.json": lambda path: write_json_atomic(path, learner)}
             if svc.checkpoint_replay:
-                buffer.save(ckpt_dir / "replay.npz")
-            write_json_atomic(ckpt_dir / "learner.json", {"counters": counters, "owed": owed, "time": time.time()})
+                writers["replay.npz"] = buffer.save
+            watermarks = replays.watermarks()
+            write_set(ckpt_dir, writers, meta={"role": role, "updates": counters["updates"],
+                                               "version": counters["version"], "ingested": counters["ingested"]})
+            durable.clear()
+            durable.update(watermarks)
 
         # Late join: the current phase and V_P (the coordinator answers), then version 0 (or the resumed one).
+        # A restarted learner goes on above every version it published before (the coordinator holds the
+        # newest): receivers ignore a version they have seen, so an older number would never be adopted.
+        for reply in session.get(keys.weights(role), timeout=1.0):
+            if reply.ok is not None:
+                held = decode_or_drop(reply.ok.payload.to_bytes(), shape, Weights, drops)
+                if held is not None and held.role == role and held.version >= counters["version"]:
+                    say(f"the run already has version {held.version} of {role}: going on from {held.version + 1}")
+                    counters["version"] = held.version + 1
         for key in [keys.phase] + ([keys.value("protagonist")] if role == "adversary" else []):
             for reply in session.get(key, timeout=1.0):
                 if reply.ok is not None:
@@ -229,9 +258,7 @@ def run(args: ServiceArgs, role: str) -> int:
                         counters["version"] - int(batch.policy_versions.min()) > svc.max_staleness_versions):
                     drops.add("stale")
                     continue
-                gap = batch.seq - last_seq.get(batch.actor_id, -1) - 1
-                counters["seq_gaps"] += max(0, gap)
-                last_seq[batch.actor_id] = batch.seq
+                counters["seq_gaps"] = replays.holes()  # a batch lost in transit (a resent one fills it)
                 buffer.add_batch(batch.obs, batch.actions, batch.rewards, batch.next_obs,
                                  batch.terminated, batch.truncated)
                 counters["batches"] += 1

@@ -29,6 +29,7 @@ from typing import Any
 import pytest
 import yaml
 
+from common.checkpoint_set import latest_set
 from common.credentials import client_overrides
 from common.keys import RunKeys
 from common.service_config import load_service_config
@@ -258,8 +259,10 @@ def check_run_dir(run_dir: Path, expected: dict[str, int]) -> dict[str, Any]:
             counted[f"{m['iteration']}/{m['phase']}"] += 1
     assert dict(counted) == expected  # exact, per phase: none lost, none counted twice
     for role in ("protagonist", "adversary"):
+        found = latest_set(run_dir / "checkpoints" / role)
+        assert found is not None, role
         for name in ("agent.npz", "replay.npz", "learner.json"):
-            assert (run_dir / "checkpoints" / role / name).is_file(), (role, name)
+            assert found.has(name), (role, name)
     for name in ("evaluations.json", "coordinator_state.json", "heatmap.png", "evaluation.md"):
         assert (run_dir / name).is_file(), name
     # The coordinator saved the resolved config beside the results (no arl run to do it here).

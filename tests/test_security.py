@@ -53,7 +53,9 @@ RECEIVE = {
     f"{P}/transitions/protagonist/*": {"learner_protagonist"},
     f"{P}/transitions/adversary/*": {"learner_adversary"},
     f"{P}/episodes/*": {"coordinator"},
-    f"{P}/status/learner_protagonist/*": {"coordinator", "observer"},
+    # actors read what the learners' checkpoints hold (their retain buffers, services/actor/retain.py)
+    f"{P}/status/learner_protagonist/*": {"coordinator", "observer", "actor"},
+    f"{P}/status/coordinator/*": {"coordinator", "observer"},
     f"{P}/**": set(),
 }
 
@@ -182,11 +184,14 @@ def test_queries_and_liveliness_follow_the_matrix(secured: tuple[Router, Path]) 
     actor = _client(router.port, creds, "actor")
     asker = _client(router.port, creds, "actor")
     observer = _client(router.port, creds, "observer")
+    learner = _client(router.port, creds, "learner_protagonist")
     seen: list[str] = []
     tokens = []
     try:
         coordinator.declare_queryable(f"{P}/weights/protagonist",
                                       lambda q: q.reply(f"{P}/weights/protagonist", b"real"))
+        coordinator.declare_queryable(f"{P}/weights/adversary",
+                                      lambda q: q.reply(f"{P}/weights/adversary", b"real-adversary"))
         coordinator.declare_queryable(f"{P}/phase", lambda q: q.reply(f"{P}/phase", b"real-phase"))
         coordinator.declare_queryable(f"{P}/tickets/*", lambda q: q.reply(str(q.key_expr), b"ids"))
         actor.declare_queryable(f"{P}/tickets/a0", lambda q: q.reply(f"{P}/tickets/a0", b"fake-ids"))
@@ -210,11 +215,15 @@ def test_queries_and_liveliness_follow_the_matrix(secured: tuple[Router, Path]) 
         assert answers(observer, f"{P}/status/**") == [b"status"]  # the wildcard `arl status` uses
         assert answers(observer, f"{P}/weights/protagonist") == []  # an observer reads status and phase only
         assert answers(asker, f"{P}/status/**") == []  # an actor asks only its own kind
+        # a restarted learner asks which version of its own role the run holds, and no other's
+        assert answers(learner, f"{P}/weights/protagonist") == [b"real"]
+        assert answers(learner, f"{P}/weights/adversary") == []
+        assert answers(asker, f"{P}/weights/adversary") == [b"real-adversary"]  # (it is served)
         assert seen == [f"{P}/alive/actor/a0"]
     finally:
         for t in tokens:
             t.undeclare()
-        for s in (coordinator, actor, asker, observer):
+        for s in (coordinator, actor, asker, observer, learner):
             s.close()
 
 

@@ -20,6 +20,7 @@ import pytest
 import yaml
 import zenoh
 
+from common.checkpoint_set import CheckpointSet, latest_set
 from common.keys import RunKeys
 from common.service_config import load_service_config
 from common.zenoh_session import loopback_client_config, open_session
@@ -62,7 +63,14 @@ def metrics(out: Path) -> list[dict[str, Any]]:
 
 
 def learner_counters(out: Path, role: str) -> dict[str, Any]:
-    return json.loads((out / "checkpoints" / role / "learner.json").read_text())["counters"]
+    return json.loads(current_checkpoint(out, role).file("learner.json").read_text())["counters"]
+
+
+def current_checkpoint(out: Path, role: str) -> CheckpointSet:
+    """The role's newest intact checkpoint set (there must be one)."""
+    found = latest_set(out / "checkpoints" / role)
+    assert found is not None, f"no checkpoint set for {role} under {out}"
+    return found
 
 
 def transitions_sent(out: Path) -> int:
@@ -97,7 +105,7 @@ def check_complete_run(out: Path, proc: subprocess.CompletedProcess[str], ticket
         assert summary["episodes"]["uncounted"] == 0 and summary["episodes"]["received"] == sum(expected.values())
     for role in ("protagonist", "adversary"):
         for name in ("agent.npz", "replay.npz", "learner.json"):
-            assert (out / "checkpoints" / role / name).is_file()
+            assert current_checkpoint(out, role).has(name)
         if lossless:
             assert learner_counters(out, role)["seq_gaps"] == 0
     for name in ("evaluations.json", "heatmap.png", "evaluation.md", "coordinator_state.json"):
@@ -166,7 +174,7 @@ def check_final_evaluation(out: Path) -> None:
     env = make_env(cfg.env)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     agent = SACAgent(obs_dim, act_dim, cfg.protagonist, seed=cfg.seed)
-    agent.load_checkpoint(out / "checkpoints" / "protagonist" / "agent.npz")
+    agent.load_checkpoint(current_checkpoint(out, "protagonist").file("agent.npz"))
     policy = NumpyPolicy(agent.export_policy())
     reference = evaluate(env, lambda obs: policy.act(obs, deterministic=True))
     env.close()
@@ -489,7 +497,7 @@ def test_ctrl_c_stops_every_process_and_arl_status_reads_a_running_run(tmp_path:
     assert processes_of(cfg["service"]["router_port"]) == []
     for log in (tmp_path / "logs").glob("*.log"):
         assert "Traceback" not in log.read_text(), log
-    assert (tmp_path / "checkpoints" / "protagonist" / "agent.npz").is_file()  # written at the clean stop
+    assert current_checkpoint(tmp_path, "protagonist").has("agent.npz")  # written at the clean stop
     state = json.loads((tmp_path / "coordinator_state.json").read_text())
     assert state["totals"]["counted"] > 0
 

@@ -46,10 +46,12 @@ from common.messages import (
     Weights,
     decode_or_drop,
     encode,
+    seq_start,
 )
 from common.sac.numpy_policy import NumpyPolicy
 from common.service_config import run_shape
 from common.zenoh_session import open_session
+from services.actor.retain import Retain
 from services.guard import PhaseGate, network_shapes, weights_fit
 from services.runtime import ServiceArgs, env_dims, log, stop_event
 
@@ -295,7 +297,9 @@ def run(args: ServiceArgs) -> int:
                           "ticket_wait_s": shared.ticket_wait_s, "eval_episodes": shared.eval_episodes,
                           "credit_waits": shared.waits,
                           "credit_wait_s": shared.wait_s, "transitions_sent": shared.transitions_sent,
-                          "batches_sent": shared.batches_sent,
+                          "batches_sent": shared.batches_sent, "batches_retained": retain.held(),
+                          "batches_resent": retain.resent, "retain_overflow": retain.overflow,
+                          "learner_restarts_seen": retain.restarts_seen,
                           "weight_swaps": sum(s.swaps for s in shared.slots.values()),
                           "protagonist_version": shared.slots[PROTAGONIST].version,
                           "adversary_version": shared.slots[ADVERSARY].version,
@@ -307,7 +311,22 @@ def run(args: ServiceArgs) -> int:
         def on_status_query(query: zenoh.Query) -> None:
             query.reply(keys.status(SERVICE, actor_id), encode(status(), shape.limits))
 
+        retain = Retain(actor_id, svc.retain_batches)
+
+        def on_learner_status(sample: zenoh.Sample) -> None:
+            msg = decode_or_drop(sample.payload.to_bytes(), shape, Status, shared.drops)
+            if msg is None:
+                return
+            role = msg.service.removeprefix("learner_")  # ids are checked by the decoder
+            if (role not in roles_needed or msg.service != f"learner_{role}"
+                    or str(sample.key_expr) != keys.status(msg.service, msg.process_id)):
+                shared.drops.add("wrong_key")
+                return
+            retain.learner_status(role, msg.info)
+
         session.declare_subscriber(keys.phase, on_phase)
+        for role in roles_needed:
+            session.declare_subscriber(keys.status_sub(f"learner_{role}"), on_learner_status)
         session.declare_subscriber(keys.weights_sub(), on_weights)
         session.declare_queryable(keys.status(SERVICE, actor_id), on_status_query)
         publishers = {role: session.declare_publisher(keys.transitions(role, actor_id),
@@ -334,7 +353,7 @@ def run(args: ServiceArgs) -> int:
         say(f"ready: phase {shared.phase.phase if shared.phase else None}, versions "
             f"{ {r: shared.slots[r].version for r in roles_needed} }")
 
-        seq = {role: 0 for role in roles_needed}
+        seq = {role: seq_start(started) for role in roles_needed}  # a restart of this id never reuses one
         send_lock = threading.Lock()
 
         def send(batcher: Batcher) -> None:
@@ -345,8 +364,9 @@ def run(args: ServiceArgs) -> int:
                 for i in range(0, len(batcher.rows), svc.batch_transitions):
                     part = Batcher(batcher.role, obs_dim, act_dim)
                     part.rows, part.tag = batcher.rows[i:i + svc.batch_transitions], batcher.tag
-                    publishers[batcher.role].put(encode(part.batch(svc.run_id, actor_id, seq[batcher.role]),
-                                                        shape.limits))
+                    payload = encode(part.batch(svc.run_id, actor_id, seq[batcher.role]), shape.limits)
+                    publishers[batcher.role].put(payload)
+                    retain.sent(batcher.role, seq[batcher.role], payload)
                     seq[batcher.role] += 1
                     shared.batches_sent += 1
                     shared.transitions_sent += len(part.rows)
@@ -507,9 +527,19 @@ def run(args: ServiceArgs) -> int:
                    for i in range(svc.envs_per_actor)]
         for t in threads:
             t.start()
+        def resend() -> None:
+            """A learner restarted from its checkpoint: what it lost goes to it again (same seq, same bytes)."""
+            again = retain.take_pending()
+            if again:
+                with send_lock:
+                    for role, payload in again:
+                        publishers[role].put(payload)
+                say(f"sent {len(again)} batches again: a learner restarted from its checkpoint")
+
         for t in threads:
             while t.is_alive():
                 t.join(0.2)
+                resend()
                 if gate.pending():
                     confirm_phase()
                 if stop.is_set():
