@@ -9,7 +9,9 @@
 3. **weight propagation latency**: this process publishes a new protagonist version and polls every
    actor's status until all act with it (publish -> in use at every actor; includes one status query).
 
-Everything on 127.0.0.1, through an in-process Zenoh router. The last line is ``transitions_per_s: X``.
+Everything on 127.0.0.1, through an in-process Zenoh router, in the open mode (``service.insecure``: the
+benchmark's own router has no access control). ``--quick`` (under a minute) takes fewer batches, shorter
+windows and fewer versions. The last line is ``transitions_per_s: X``.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ sys.path.insert(0, str(ROOT))
 from common.arl.episode import to_env_action  # noqa: E402
 from common.envs.factory import make_env  # noqa: E402
 from common.keys import RunKeys  # noqa: E402
-from common.messages import PhaseAnnouncement, TransitionBatch, Weights, encode  # noqa: E402
+from common.messages import PhaseAnnouncement, Tickets, TransitionBatch, Weights, encode  # noqa: E402
 from common.sac.numpy_policy import NumpyPolicy  # noqa: E402
 from common.service_config import load_service_config  # noqa: E402
 from common.zenoh_session import loopback_client_config, open_loopback_router, open_session  # noqa: E402
@@ -77,12 +79,17 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", default=str(ROOT / "configs" / "smoke.yaml"))
     p.add_argument("--actors", type=int, default=2)
-    p.add_argument("--batches", type=int, default=2000)
+    p.add_argument("--batches", type=int, default=None, help="default 2000 (--quick: 400)")
     p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--versions", type=int, default=None, help="weight versions timed (default 100, --quick: 30)")
+    p.add_argument("--quick", action="store_true", help="a short run (under a minute)")
     args = p.parse_args()
+    args.batches = args.batches or (400 if args.quick else 2000)
+    args.versions = args.versions or (30 if args.quick else 100)
+    window_s = 1.5 if args.quick else 3.0
     work = Path(tempfile.mkdtemp(prefix="arl-bench-"))
     data = yaml.safe_load(Path(args.config).read_text())
-    data.setdefault("service", {}).update(run_id=RUN, max_lag_steps=0, linger_s=0.2)
+    data.setdefault("service", {}).update(run_id=RUN, max_lag_steps=0, linger_s=0.2, insecure=True)
     cfg_path = work / "config.yaml"
     cfg_path.write_text(yaml.safe_dump(data))
     cfg = load_service_config(cfg_path)
@@ -139,14 +146,21 @@ def main() -> None:
             held[keys.weights("adversary")] = weights("adversary", 1)
             for key in list(held):
                 session.declare_queryable(key, lambda q, key=key: q.reply(key, held[key]))
+
+            def no_tickets(query: zenoh.Query) -> None:  # free-running: an actor only binds its id, gets none
+                actor = str(query.key_expr).rsplit("/", 1)[-1]
+                query.reply(str(query.key_expr), encode(Tickets(run_id=RUN, actor_id=actor, secret="", iteration=0,
+                                                                phase="protagonist", ids=())))
+
+            session.declare_queryable(keys.tickets_sub(), no_tickets)
             wpub = session.declare_publisher(keys.weights("protagonist"), congestion_control=block)
             for i in range(args.actors):
                 procs.append(start("services.actor", cfg_path, port, work, f"actor-{i}"))
             wait_status(session, keys, "actor", args.actors)
-            time.sleep(2.0)
+            time.sleep(window_s * 2 / 3)
             before = {s.process_id: s.counters["steps"] for s in query_status(session, keys, "actor")}
             t0 = time.perf_counter()
-            time.sleep(3.0)
+            time.sleep(window_s)
             after = {s.process_id: s.counters["steps"] for s in query_status(session, keys, "actor")}
             dt = time.perf_counter() - t0
             actor_rates = [(after[a] - before[a]) / dt for a in before]
@@ -154,7 +168,7 @@ def main() -> None:
             policy = NumpyPolicy(tensors, seed=0)
             obs, _ = env.reset(seed=0)
             steps, t0 = 0, time.perf_counter()
-            while time.perf_counter() - t0 < 2.0:
+            while time.perf_counter() - t0 < window_s:
                 action = policy.act(obs)
                 obs, _, terminated, truncated, _ = env.step(to_env_action(action, env.action_space))
                 steps += 1
@@ -166,7 +180,7 @@ def main() -> None:
                   f"numpy policy {bare:,.0f} steps/s: overhead {1e6 / per_actor - 1e6 / bare:.0f} us a step")
 
             latencies = []
-            for version in range(2, 22):
+            for version in range(2, 2 + args.versions):
                 t0 = time.perf_counter()
                 wpub.put(weights("protagonist", version))
                 held[keys.weights("protagonist")] = weights("protagonist", version)
@@ -178,10 +192,11 @@ def main() -> None:
                 time.sleep(0.05)
             lat = np.array(latencies) * 1e3
             print(f"weight propagation (publish -> in use at all {args.actors} actors, incl. one status query): "
-                  f"median {np.median(lat):.1f} ms, max {lat.max():.1f} ms over {len(lat)} versions")
+                  f"median {np.median(lat):.1f} ms, p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms "
+                  f"over {len(lat)} versions")
             session.put(keys.phase, encode(PhaseAnnouncement(
                 run_id=RUN, seq=1, iteration=0, iterations=1, phase="done", quota=0, counted=0,
-                adversary_version=1, protagonist_version=21, value_version=0, credits=None, tickets=None,
+                adversary_version=1, protagonist_version=1 + args.versions, value_version=0, credits=None, tickets=None,
                 eval_round=0, eval_version=0, eval_starts=None)),
                 congestion_control=block)
         finally:
