@@ -54,6 +54,13 @@ def _status(args: argparse.Namespace) -> int:
                   credentials=args.credentials)
 
 
+def _estop(args: argparse.Namespace) -> int:
+    from services.estop import estop
+
+    return estop(args.run, release=args.release, reason=args.reason, connect=args.connect, overrides=args.set,
+                 credentials=args.credentials)
+
+
 def _credentials(args: argparse.Namespace) -> int:
     from common.credentials import make_credentials
 
@@ -96,6 +103,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the run's credentials folder (default: the config's service.credentials); "
                         "arl status logs in as the read-only observer")
     p.set_defaults(func=_status)
+
+    p = sub.add_parser("estop", help="engage the emergency stop of a run's robots (latched), or release it")
+    p.add_argument("run", help="the run directory (holding its resolved config.yaml) or its config file")
+    p.add_argument("--release", action="store_true", help="release a latched e-stop (needs the operator's credentials)")
+    p.add_argument("--reason", default="", help="why (shown in every driver's status and log)")
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint of the run's router (default: the one in the config)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="the run's overrides")
+    p.add_argument("--credentials", default=None, metavar="DIR", help="the run's credentials folder")
+    p.set_defaults(func=_estop)
 
     p = sub.add_parser("credentials", help="make a folder of fresh Zenoh credentials (one per role) for a run")
     p.add_argument("folder", help="where the files go (made 0700; files 0600)")

@@ -6,9 +6,11 @@
     <principal>.password     one password per principal, read by the processes of that role
 
 every file mode 0600, the folder 0700. The principals are the services' names, plus ``observer`` for
-read-only tools (``arl status``, the launcher's progress line)::
+read-only tools (``arl status``, the launcher's progress line), and the robot's three::
 
-    coordinator  learner_protagonist  learner_adversary  actor  observer
+    coordinator  learner_protagonist  learner_adversary  actor  observer  hardware_actor  robot  operator
+
+Every principal may engage the run's e-stop (``estop/engage``); only ``operator`` may release it.
 
 A process authenticates as its principal (Zenoh ``transport/auth/usrpwd``: :func:`client_overrides`);
 the router checks the password against the dictionary and applies :func:`access_control` to everything
@@ -35,8 +37,11 @@ from typing import Any, Final
 
 from common.keys import ROLES, RunKeys
 
-PRINCIPALS: Final = ("coordinator", "learner_protagonist", "learner_adversary", "actor", "observer")
-"""The Zenoh users of a run: one per role, and ``observer`` (read-only)."""
+PRINCIPALS: Final = ("coordinator", "learner_protagonist", "learner_adversary", "actor", "observer",
+                     "hardware_actor", "robot", "operator")
+"""The Zenoh users of a run: one per role, ``observer`` (read-only), and for robots (docs/robot.md):
+``hardware_actor`` (an actor that may also command the robot), ``robot`` (a robot driver) and
+``operator`` (the person's tools: reset confirmations and the e-stop's release)."""
 
 DICTIONARY: Final = "passwords"
 """The router's user/password dictionary file in a credentials folder."""
@@ -154,6 +159,30 @@ def permissions(run_id: str) -> dict[str, dict[str, list[str]]]:
             "watch": [],
         },
     }
+    robot_state = [k.robot_sub("state"), k.robot_sub("driver_status")]
+    out["hardware_actor"] = {
+        **{verb: list(keys) for verb, keys in out["actor"].items()},
+        "publish": [*out["actor"]["publish"], k.robot_sub("command"), k.robot_sub("reset")],
+        "receive": [*out["actor"]["receive"], *robot_state],
+        "token": [k.alive_sub("actor"), k.alive_sub("hardware")],
+    }
+    out["robot"] = {
+        "publish": list(robot_state),
+        "receive": [k.robot_sub("command"), k.robot_sub("reset"), k.robot_sub("confirm"), k.estop_engage,
+                    k.estop_release],
+        "query": [],
+        "serve": [k.status_sub("robot")],
+        "token": [k.alive_sub("robot")],
+        "watch": [],
+    }
+    out["operator"] = {
+        "publish": [k.robot_sub("confirm"), k.estop_release],
+        "receive": [*robot_state, status_any],
+        "query": [status_any],
+        "serve": [],
+        "token": [],
+        "watch": [],
+    }
     for name, role in learners.items():
         out[name] = {
             "publish": [k.weights(role), k.value(role), k.status_sub(name)],
@@ -163,6 +192,8 @@ def permissions(run_id: str) -> dict[str, dict[str, list[str]]]:
             "token": [k.alive_sub(name)],
             "watch": [],
         }
+    for may in out.values():  # anyone may stop the robots
+        may["publish"] = [*may["publish"], k.estop_engage]
     return out
 
 

@@ -14,6 +14,13 @@ module writes a key string.
     arl/<run>/tickets/<actor_id>              Tickets, the coordinator's queryable (an actor asks for its own)
     arl/<run>/status/<service>/<process_id>   Status, queryable (and optionally published)
     arl/<run>/alive/<service>/<process_id>    liveliness token, one per process
+    arl/<run>/robot/<robot_id>/state          JointState, robot driver -> its hardware actor (docs/robot.md)
+    arl/<run>/robot/<robot_id>/command        JointCommand, hardware actor -> robot driver
+    arl/<run>/robot/<robot_id>/driver_status  DriverStatus, robot driver -> everyone
+    arl/<run>/robot/<robot_id>/reset          ResetRequest, hardware actor -> robot driver
+    arl/<run>/robot/<robot_id>/confirm        ResetConfirm, operator -> robot driver
+    arl/<run>/estop/engage                    EStop (engaged), anyone -> every robot driver of the run
+    arl/<run>/estop/release                   EStop (released), operator -> every robot driver of the run
 
 The publisher's own id is the last chunk of the transitions and episodes keys: with Zenoh access control
 a process can be allowed to publish only under its own id, and a receiver can check that the message's
@@ -35,6 +42,9 @@ ROOT: Final = "arl"
 
 ROLES: Final = ("adversary", "protagonist")
 """The two agents; each has its own transitions, weights and value keys."""
+
+ROBOT_CHANNELS: Final = ("state", "command", "driver_status", "reset", "confirm")
+"""The keys of one robot (docs/robot.md)."""
 
 MAX_ID_LEN: Final = 64
 """Longest run id, process id or service name."""
@@ -132,6 +142,30 @@ class RunKeys:
     def tickets_sub(self) -> str:
         """Every actor's tickets key (the coordinator's queryable)."""
         return f"{self.prefix}/tickets/*"
+
+    # --- robots (docs/robot.md) ---------------------------------------------------------------------
+    def robot(self, robot_id: str, channel: str) -> str:
+        """One of a robot's channels (:data:`ROBOT_CHANNELS`): ``state``, ``command``, ``driver_status``,
+        ``reset`` or ``confirm``."""
+        if channel not in ROBOT_CHANNELS:
+            raise ValueError(f"invalid robot channel {channel!r}: expected one of {list(ROBOT_CHANNELS)}")
+        return f"{self.prefix}/robot/{validate_id(robot_id, 'robot id')}/{channel}"
+
+    def robot_sub(self, channel: str) -> str:
+        """That channel of every robot of the run."""
+        if channel not in ROBOT_CHANNELS:
+            raise ValueError(f"invalid robot channel {channel!r}: expected one of {list(ROBOT_CHANNELS)}")
+        return f"{self.prefix}/robot/*/{channel}"
+
+    @property
+    def estop_engage(self) -> str:
+        """Where any tool engages the run's emergency stop (every driver of the run latches it)."""
+        return f"{self.prefix}/estop/engage"
+
+    @property
+    def estop_release(self) -> str:
+        """Where the operator (only) releases a latched emergency stop."""
+        return f"{self.prefix}/estop/release"
 
     # --- observability ----------------------------------------------------------------------------
     def status(self, service: str, process_id: str) -> str:

@@ -48,7 +48,7 @@ import numpy as np
 
 from common.keys import ROLES, is_valid_id
 
-SCHEMA_VERSION: Final = 4
+SCHEMA_VERSION: Final = 5
 """The wire schema version. Any change to the wire format (a field added, removed, renamed, retyped or
 given a new meaning) bumps it; a decoder accepts only :data:`SUPPORTED_SCHEMAS`."""
 
@@ -59,6 +59,9 @@ PHASES: Final = ("adversary", "protagonist", "evaluation", "done")
 learns); ``"done"`` once the last iteration has finished."""
 
 TRAINING_PHASES: Final = ("adversary", "protagonist")
+
+ACTOR_KINDS: Final = ("sim", "hardware")
+"""Provenance of transitions and episodes (schema 5): a simulated env, or a robot (docs/robot.md)."""
 
 NETS: Final = ("policy", "value")
 """What a :class:`Weights` message holds: a policy (for actors) or a value net (``V_P``)."""
@@ -83,6 +86,7 @@ DROP_REASONS: Final = (
 """Every reason :func:`decode` gives; services may count their own reasons (e.g. ``"stale"``) alongside."""
 
 Role: TypeAlias = Literal["adversary", "protagonist"]
+ActorKind: TypeAlias = Literal["sim", "hardware"]
 Phase: TypeAlias = Literal["adversary", "protagonist", "evaluation", "done"]
 Net: TypeAlias = Literal["policy", "value"]
 Scalar: TypeAlias = bool | int | float | str
@@ -211,6 +215,10 @@ class TransitionBatch:
     """bool [n]: the episode reached a terminal state (no bootstrapping)."""
     truncated: np.ndarray
     """bool [n]: the episode (or this role's segment) was cut by its time limit."""
+    actor_kind: ActorKind = "sim"
+    """Where these steps were taken: ``"sim"`` or ``"hardware"`` (schema 5)."""
+    robot_id: str = ""
+    """The robot's id for ``"hardware"`` (an id), empty for ``"sim"`` (schema 5)."""
 
     @property
     def n(self) -> int:
@@ -256,6 +264,13 @@ class EpisodeReport:
     handover: tuple[float, ...] = ()
     """The observation the protagonist started from (where the adversary left it; the start itself
     without an adversary), or where the adversary's step ended the task (schema 4; an instrument)."""
+    actor_kind: ActorKind = "sim"
+    """Where the episode ran: ``"sim"`` or ``"hardware"`` (schema 5)."""
+    robot_id: str = ""
+    """The robot's id for ``"hardware"``, empty for ``"sim"`` (schema 5)."""
+    stop_reason: str = ""
+    """Why a hardware episode ended early (``"stale_state"``, ``"protective_stop"``, ``"estop"``,
+    ``"non_finite_action"`` ...), empty otherwise (schema 5)."""
 
 
 @dataclass(frozen=True, slots=True, kw_only=True)
@@ -632,6 +647,8 @@ def _decode_transitions(o: dict[str, Any], expect: RunShape) -> TransitionBatch:
         next_obs=_array(o["next_obs"], "next_obs", _FLOAT, lim),
         terminated=_array(o["terminated"], "terminated", _BOOL, lim),
         truncated=_array(o["truncated"], "truncated", _BOOL, lim),
+        actor_kind=_str(o["actor_kind"], "actor_kind"),  # type: ignore[arg-type]
+        robot_id=_str(o["robot_id"], "robot_id"),
     )
     _check_transitions(msg, expect.obs_dim, expect.act_dim, lim)
     return msg
@@ -657,6 +674,9 @@ def _decode_episode(o: dict[str, Any], expect: RunShape) -> EpisodeReport:
         protagonist_version=_int(o["protagonist_version"], "protagonist_version"),
         actor_steps=_int(o["actor_steps"], "actor_steps"),
         handover=_float_tuple(o["handover"], "handover", expect.limits),
+        actor_kind=_str(o["actor_kind"], "actor_kind"),  # type: ignore[arg-type]
+        robot_id=_str(o["robot_id"], "robot_id"),
+        stop_reason=_str(o["stop_reason"], "stop_reason"),
     )
     _check_episode(msg, expect.limits)
     return msg
@@ -806,6 +826,7 @@ def _check_transitions(m: TransitionBatch, obs_dim: int, act_dim: int, lim: Limi
     _check_range(m.seq, "seq")
     _check_range(m.iteration, "iteration")
     _check_enum(m.phase, "phase", TRAINING_PHASES)
+    _check_provenance(m.actor_kind, m.robot_id)
     if m.rewards.ndim != 1:
         raise DecodeError("bad_shape", f"rewards: rank {m.rewards.ndim}, expected 1")
     n = m.rewards.shape[0]
@@ -838,6 +859,9 @@ def _check_episode(m: EpisodeReport, lim: Limits) -> None:
         _check_range(getattr(m, name), name)
     _check_range(m.start_index, "start_index", -1)
     _check_enum(m.phase, "phase", PHASES)
+    _check_provenance(m.actor_kind, m.robot_id)
+    if m.stop_reason:
+        _check_name(m.stop_reason, "stop_reason", lim)
     if m.adversary_steps + m.protagonist_steps < 1:
         raise DecodeError("bad_value", "an episode of no steps")
     _check_finite(m.protagonist_return, "protagonist_return")
@@ -854,6 +878,14 @@ def _check_episode(m: EpisodeReport, lim: Limits) -> None:
     else:
         for x in start:
             _check_finite(x, "start[]")
+
+
+def _check_provenance(actor_kind: str, robot_id: str) -> None:
+    _check_enum(actor_kind, "actor_kind", ACTOR_KINDS)
+    if actor_kind == "hardware":
+        _check_id(robot_id, "robot_id")
+    elif robot_id:
+        raise DecodeError("bad_value", "robot_id: must be empty for a sim actor")
 
 
 def _check_phase(m: PhaseAnnouncement) -> None:
@@ -1011,6 +1043,8 @@ def _norm_transitions(msg: TransitionBatch, lim: Limits) -> TransitionBatch:
         next_obs=_enc_array(msg.next_obs, "next_obs", np.float32),
         terminated=_enc_array(msg.terminated, "terminated", np.bool_),
         truncated=_enc_array(msg.truncated, "truncated", np.bool_),
+        actor_kind=_enc_str(msg.actor_kind, "actor_kind"),  # type: ignore[arg-type]
+        robot_id=_enc_str(msg.robot_id, "robot_id"),
     )
     # The receiver checks against the run's dims; the sender against its own arrays' dims.
     obs_dim = m.obs.shape[1] if m.obs.ndim == 2 else -1
@@ -1039,6 +1073,9 @@ def _norm_episode(msg: EpisodeReport, lim: Limits) -> EpisodeReport:
         protagonist_version=_enc_int(msg.protagonist_version, "protagonist_version"),
         actor_steps=_enc_int(msg.actor_steps, "actor_steps"),
         handover=tuple(_enc_float(x, "handover[]") for x in msg.handover),
+        actor_kind=_enc_str(msg.actor_kind, "actor_kind"),  # type: ignore[arg-type]
+        robot_id=_enc_str(msg.robot_id, "robot_id"),
+        stop_reason=_enc_str(msg.stop_reason, "stop_reason"),
     )
     _check_episode(m, lim)
     return m
@@ -1297,6 +1334,7 @@ class DropCounter:
 
 
 __all__ = [
+    "ACTOR_KINDS",
     "DEFAULT_LIMITS",
     "DROP_REASONS",
     "KINDS",

@@ -18,6 +18,93 @@ from common.zenoh_session import ZENOH_HEADROOM, ZenohConfig
 
 
 @dataclass
+class RobotConfig:
+    """A robot in the run (docs/robot.md): its driver, its hardware actors, and the safety layer's limits.
+
+    robot_id:
+        The robot's id (its keys are ``arl/<run>/robot/<robot_id>/...``); ``--robot`` overrides it.
+    simulate:
+        ``arl run`` starts the simulated robot (``python -m services.robot_sim``) when there are hardware
+        actors; false: a real driver is started by hand.
+    hardware_actors:
+        Hardware actors ``arl run`` starts (0 or 1: one robot, one actor).
+    phases:
+        The training phases in which hardware actors take episodes (tickets); the adversary never acts
+        on hardware (episodes start from the reset distribution), and the sim evaluation rounds are the
+        simulated actors' alone.
+    control_hz:
+        The driver's control rate, and the hardware actor's step rate.
+    command_latency_s / state_noise_rad:
+        The simulated robot's command latency and joint-state noise (standard deviation).
+    watchdog_margin_s:
+        The driver holds position when no valid command came within one control period plus this.
+    stale_state_s:
+        The hardware actor ends the episode (flagged ``stale_state``) when no joint state came this long.
+    joint_margin_rad:
+        Targets are kept this far inside the URDF's joint limits.
+    max_step_rad / max_velocity:
+        Most a target may move from the previous one per step, and from the measured position per
+        control period divided by the period (rad/s).
+    workspace_low / workspace_high:
+        The box (world frame, m) the flange and the S's centre must stay in (forward kinematics).
+    reset_speed:
+        Joint speed (rad/s) of the scripted reset motion.
+    reset_timeout_s:
+        Longest the hardware actor waits for a reset (and the operator) before giving the episode up.
+    auto_confirm_s:
+        The simulated robot only: a stand-in operator confirms each reset this long after the arm got
+        there (null: wait for a person: ``arl operator`` or a :class:`ResetConfirm`).
+    """
+
+    robot_id: str = "iiwa-sim-0"
+    simulate: bool = True
+    hardware_actors: int = 0
+    phases: list[str] = field(default_factory=lambda: ["protagonist"])
+    control_hz: float = 50.0
+    command_latency_s: float = 0.002
+    state_noise_rad: float = 1e-4
+    watchdog_margin_s: float = 0.01
+    stale_state_s: float = 0.1
+    joint_margin_rad: float = 0.05
+    max_step_rad: float = 0.02
+    max_velocity: float = 1.5
+    workspace_low: list[float] = field(default_factory=lambda: [-0.2, -0.7, 0.05])
+    workspace_high: list[float] = field(default_factory=lambda: [1.0, 0.7, 1.3])
+    reset_speed: float = 0.8
+    reset_timeout_s: float = 120.0
+    auto_confirm_s: float | None = None
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.control_hz
+
+    def validate(self) -> list[str]:
+        errors = []
+        if not is_valid_id(self.robot_id):
+            errors.append(f"robot_id: {self.robot_id!r} is not an id (1-64 characters of [A-Za-z0-9._-])")
+        if self.hardware_actors not in (0, 1):
+            errors.append(f"hardware_actors: 0 or 1 (one robot drives one actor), got {self.hardware_actors}")
+        for ph in self.phases:
+            if ph not in ("adversary", "protagonist"):
+                errors.append(f"phases: {ph!r} is not a training phase (adversary, protagonist)")
+        if not 1.0 <= self.control_hz <= 1000.0:
+            errors.append(f"control_hz: must be in [1, 1000], got {self.control_hz}")
+        for name in ("command_latency_s", "state_noise_rad", "watchdog_margin_s", "joint_margin_rad"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                errors.append(f"{name}: must be in [0, 1), got {getattr(self, name)}")
+        for name in ("stale_state_s", "max_step_rad", "max_velocity", "reset_speed", "reset_timeout_s"):
+            if not getattr(self, name) > 0.0:
+                errors.append(f"{name}: must be positive, got {getattr(self, name)}")
+        if len(self.workspace_low) != 3 or len(self.workspace_high) != 3:
+            errors.append("workspace_low/workspace_high: 3 numbers each (x, y, z in m)")
+        elif any(lo >= hi for lo, hi in zip(self.workspace_low, self.workspace_high, strict=True)):
+            errors.append("workspace_low: must be below workspace_high on every axis")
+        if self.auto_confirm_s is not None and self.auto_confirm_s < 0:
+            errors.append(f"auto_confirm_s: must be null or at least 0, got {self.auto_confirm_s}")
+        return errors
+
+
+@dataclass
 class ServiceConfig:
     """How the run is deployed as processes talking over Zenoh.
 
@@ -59,6 +146,8 @@ class ServiceConfig:
         A folder made by ``arl credentials`` (``arl run`` makes one per run in ``RUN_DIR/credentials``):
         each process authenticates to the router as its role, and the router enforces the access-control
         list of :mod:`common.credentials`. Required unless ``insecure``.
+    robot:
+        A robot and its hardware actors (:class:`RobotConfig`, docs/robot.md).
     insecure:
         ``true``: today's open mode, no authentication and no access control (anyone who reaches the
         router can join and publish anything); each process says so in one log line.
@@ -80,6 +169,7 @@ class ServiceConfig:
     max_message_bytes: int = DEFAULT_LIMITS.max_message_bytes
     credentials: str | None = None
     insecure: bool = False
+    robot: RobotConfig = field(default_factory=RobotConfig)
 
     def validate(self) -> list[str]:
         errors = []
@@ -87,7 +177,9 @@ class ServiceConfig:
             errors.append(f"run_id: {self.run_id!r} is not an id (1-64 characters of [A-Za-z0-9._-])")
         if not 0 <= self.router_port <= 65535:
             errors.append(f"router_port: must be in [0, 65535], got {self.router_port}")
-        for name in ("actors", "envs_per_actor", "weights_every_updates", "checkpoint_every_updates",
+        if self.actors < 0:
+            errors.append(f"actors: must be 0 (all actors external) or more, got {self.actors}")
+        for name in ("envs_per_actor", "weights_every_updates", "checkpoint_every_updates",
                      "batch_transitions"):
             if getattr(self, name) < 1:
                 errors.append(f"{name}: must be at least 1, got {getattr(self, name)}")

@@ -151,6 +151,12 @@ def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: st
         children.append(_start("coordinator", "services.coordinator", [*common_args, "--id", "coordinator"], logs))
         for i in range(svc.actors):
             children.append(_start(f"actor-{i}", "services.actor", [*common_args, "--id", f"actor-{i}"], logs))
+        robot = svc.robot  # docs/robot.md: the simulated robot, and a hardware actor stepping it
+        if robot.hardware_actors and robot.simulate:
+            children.append(_start("robot", "services.robot_sim", [*common_args, "--id", robot.robot_id], logs))
+        for i in range(robot.hardware_actors):
+            children.append(_start(f"hw-actor-{i}", "services.actor",
+                                   [*common_args, "--id", f"hw-actor-{i}", "--robot", robot.robot_id], logs))
         say(f"arl run: {len(children)} services on {ep}, run id {svc.run_id!r}, files in {run_dir}")
         coordinator = next(c for c in children if c.name == "coordinator")
         reported: set[str] = set()
@@ -169,7 +175,7 @@ def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: st
                 time.sleep(0.1)
         # The coordinator has finished: the others have left (or are about to).
         deadline = time.monotonic() + STOP_TIMEOUT_S
-        while time.monotonic() < deadline and any(c.process.poll() is None for c in children):
+        while time.monotonic() < deadline and any(c.process.poll() is None for c in children if c.name != "robot"):
             time.sleep(0.1)
     except KeyboardInterrupt:
         interrupted = True

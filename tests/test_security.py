@@ -40,20 +40,33 @@ PUBLISH = {
     f"{P}/weights/protagonist": {"learner_protagonist"},
     f"{P}/weights/adversary": {"learner_adversary"},
     f"{P}/value/protagonist": {"learner_protagonist"},
-    f"{P}/transitions/protagonist/a0": {"actor"},
-    f"{P}/transitions/adversary/a0": {"actor"},
-    f"{P}/episodes/a0": {"actor"},
+    f"{P}/transitions/protagonist/a0": {"actor", "hardware_actor"},
+    f"{P}/transitions/adversary/a0": {"actor", "hardware_actor"},
+    f"{P}/episodes/a0": {"actor", "hardware_actor"},
     f"{P}/status/learner_protagonist/x": {"learner_protagonist"},
+    # robots (docs/robot.md): only a hardware actor commands, only the driver reports, only the operator
+    # confirms and releases the e-stop; anyone engages it
+    f"{P}/robot/r0/command": {"hardware_actor"},
+    f"{P}/robot/r0/reset": {"hardware_actor"},
+    f"{P}/robot/r0/state": {"robot"},
+    f"{P}/robot/r0/confirm": {"operator"},
+    f"{P}/estop/engage": set(PRINCIPALS),
+    f"{P}/estop/release": {"operator"},
 }
 # subscriber key expression -> who may subscribe there (and be sent what matches)
 RECEIVE = {
-    f"{P}/phase": {"actor", "learner_protagonist", "learner_adversary", "observer"},
-    f"{P}/weights/*": {"coordinator", "actor"},
+    f"{P}/phase": {"actor", "hardware_actor", "learner_protagonist", "learner_adversary", "observer"},
+    f"{P}/weights/*": {"coordinator", "actor", "hardware_actor"},
     f"{P}/value/protagonist": {"coordinator", "learner_adversary"},
     f"{P}/transitions/protagonist/*": {"learner_protagonist"},
     f"{P}/transitions/adversary/*": {"learner_adversary"},
     f"{P}/episodes/*": {"coordinator"},
-    f"{P}/status/learner_protagonist/*": {"coordinator", "observer"},
+    f"{P}/status/learner_protagonist/*": {"coordinator", "observer", "operator"},
+    f"{P}/robot/r0/command": {"robot"},
+    f"{P}/robot/*/state": {"hardware_actor", "operator"},
+    f"{P}/robot/r0/confirm": {"robot"},
+    f"{P}/estop/engage": {"robot"},
+    f"{P}/estop/release": {"robot"},
     f"{P}/**": set(),
 }
 

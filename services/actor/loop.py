@@ -50,6 +50,7 @@ from common.messages import (
 from common.sac.numpy_policy import NumpyPolicy
 from common.service_config import run_shape
 from common.zenoh_session import open_session
+from services.actor.hardware import HardwareEnv, HardwareUnavailableError, RobotLink
 from services.guard import PhaseGate, network_shapes, weights_fit
 from services.runtime import ServiceArgs, env_dims, log, stop_event
 
@@ -202,7 +203,7 @@ class Batcher:
         self.tag: tuple[int, str] | None = None
         self.obs_dim, self.act_dim = obs_dim, act_dim
 
-    def batch(self, run_id: str, actor_id: str, seq: int) -> TransitionBatch:
+    def batch(self, run_id: str, actor_id: str, seq: int, **provenance: str) -> TransitionBatch:
         cols = list(zip(*self.rows, strict=True))
         assert self.tag is not None
         return TransitionBatch(
@@ -213,7 +214,8 @@ class Batcher:
             actions=np.array(cols[3], dtype=np.float32).reshape(-1, self.act_dim),
             rewards=np.array(cols[4], dtype=np.float32),
             next_obs=np.array(cols[5], dtype=np.float32).reshape(-1, self.obs_dim),
-            terminated=np.array(cols[6], dtype=bool), truncated=np.array(cols[7], dtype=bool))
+            terminated=np.array(cols[6], dtype=bool), truncated=np.array(cols[7], dtype=bool),
+            **provenance)  # type: ignore[arg-type]
 
 
 def run(args: ServiceArgs) -> int:
@@ -230,12 +232,20 @@ def run(args: ServiceArgs) -> int:
     learning_adversary = cfg.arl.adversary == "sac"
     roles_needed = [PROTAGONIST] + ([ADVERSARY] if learning_adversary else [])
     started = time.time()
+    # A hardware actor (``--robot ID``, docs/robot.md): one env on the robot, behind the safety layer.
+    robot_id: str | None = args.extra.get("robot")
+    kind = "sim" if robot_id is None else "hardware"
+    provenance: dict[str, Any] = {"actor_kind": kind, "robot_id": robot_id or ""}
+    hardware_envs: list[Any] = []
+    if robot_id is not None and svc.envs_per_actor != 1:
+        say(f"a hardware actor steps one robot: envs_per_actor {svc.envs_per_actor} -> 1")
 
     if (insecure := svc.security_line()) is not None:
         say(insecure)
     gate = PhaseGate(shared.drops)
     nets = network_shapes(cfg, obs_dim, act_dim)
-    with open_session(svc.zenoh_client(args.connect, SERVICE)) as session:
+    principal = SERVICE if robot_id is None else "hardware_actor"
+    with open_session(svc.zenoh_client(args.connect, principal)) as session:
         def on_phase(sample: zenoh.Sample, trusted: bool = False) -> None:
             msg = decode_or_drop(sample.payload.to_bytes(), shape, PhaseAnnouncement, shared.drops)
             if msg is not None and gate.offer(msg, trusted) is not None:
@@ -299,9 +309,13 @@ def run(args: ServiceArgs) -> int:
                           "weight_swaps": sum(s.swaps for s in shared.slots.values()),
                           "protagonist_version": shared.slots[PROTAGONIST].version,
                           "adversary_version": shared.slots[ADVERSARY].version,
-                          "uptime_s": time.time() - started},
+                          "uptime_s": time.time() - started,
+                          **{f"safety_{k}": v for e in hardware_envs for k, v in e.safety.counts.items()},
+                          **{f"stop_{k}": v for e in hardware_envs for k, v in e.stops.items()},
+                          **({"safety_commands": sum(e.safety.commands for e in hardware_envs)}
+                             if hardware_envs else {})},
                 dropped=shared.drops.snapshot(),
-                info={"pid": os.getpid(), "phase": p.phase if p else None,
+                info={"pid": os.getpid(), "phase": p.phase if p else None, "kind": kind, "robot_id": robot_id,
                       "credit": (p.credits or {}).get(actor_id) if p else None})
 
         def on_status_query(query: zenoh.Query) -> None:
@@ -330,6 +344,12 @@ def run(args: ServiceArgs) -> int:
                             on_weights(reply.ok)
             if not _ready(shared, roles_needed):
                 stop.wait(0.2)
+        # A hardware actor says so first (the coordinator then gives it only tickets of robot.phases, and
+        # no sim evaluation starts); then the actor token that admits it.
+        hw_token = (session.liveliness().declare_token(keys.alive("hardware", actor_id))
+                    if robot_id is not None else None)
+        if hw_token is not None:
+            time.sleep(0.2)
         token = session.liveliness().declare_token(keys.alive(SERVICE, actor_id))  # keep the reference
         say(f"ready: phase {shared.phase.phase if shared.phase else None}, versions "
             f"{ {r: shared.slots[r].version for r in roles_needed} }")
@@ -345,15 +365,21 @@ def run(args: ServiceArgs) -> int:
                 for i in range(0, len(batcher.rows), svc.batch_transitions):
                     part = Batcher(batcher.role, obs_dim, act_dim)
                     part.rows, part.tag = batcher.rows[i:i + svc.batch_transitions], batcher.tag
-                    publishers[batcher.role].put(encode(part.batch(svc.run_id, actor_id, seq[batcher.role]),
-                                                        shape.limits))
+                    publishers[batcher.role].put(encode(part.batch(svc.run_id, actor_id, seq[batcher.role],
+                                                                   **provenance), shape.limits))
                     seq[batcher.role] += 1
                     shared.batches_sent += 1
                     shared.transitions_sent += len(part.rows)
             batcher.rows.clear()
 
         def worker(index: int) -> None:
-            env = RewardTap(make_env(cfg.env))
+            if robot_id is not None:
+                hw = HardwareEnv(RobotLink(session, keys, robot_id, shared.drops), svc.robot, cfg.env.kwargs,
+                                 stop, say)
+                hardware_envs.append(hw)
+                env = RewardTap(hw)
+            else:
+                env = RewardTap(make_env(cfg.env))
             rng = np.random.default_rng([cfg.seed, _actor_seed(actor_id), index])
             random_adversary = random_policy(act_dim, rng) if cfg.arl.adversary == "random" else None
             batchers = {role: Batcher(role, obs_dim, act_dim) for role in (PROTAGONIST, ADVERSARY)}
@@ -384,7 +410,8 @@ def run(args: ServiceArgs) -> int:
                         raise EvaluationStartedError
                     shared.steps += 1
                     tag = (p.iteration, p.phase)
-                shared.slots[role].refresh(cfg.seed)
+                if robot_id is None:  # on hardware, weights change only between episodes
+                    shared.slots[role].refresh(cfg.seed)
                 env.role = role
                 current["tag"] = tag
                 return tag
@@ -404,6 +431,9 @@ def run(args: ServiceArgs) -> int:
             def sink(role: str, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray,
                      terminated: bool, truncated: bool) -> None:
                 b = batchers[role]
+                if not (np.all(np.isfinite(action)) and np.all(np.isfinite(obs)) and np.all(np.isfinite(next_obs))):
+                    shared.drops.add("non_finite_transition")  # refused by the safety layer; never sent
+                    return
                 tag = current["tag"]
                 if b.tag != tag:
                     send(b)  # a batch holds one (iteration, phase)
@@ -432,14 +462,15 @@ def run(args: ServiceArgs) -> int:
                     protagonist_return=result.protagonist_return, adversary_return=0.0, success=result.success,
                     terminated=result.terminated, adversary_steps=0,
                     protagonist_steps=result.protagonist_steps, adversary_version=0,
-                    protagonist_version=slot.version, actor_steps=shared.steps, handover=_handover(result))
+                    protagonist_version=slot.version, actor_steps=shared.steps, handover=_handover(result),
+                    **provenance, stop_reason=getattr(env.unwrapped, "stop_reason", ""))
                 with send_lock:
                     episodes_pub.put(encode(report, shape.limits))
                 with shared.lock:
                     shared.eval_episodes += 1
 
             protagonist = acting(PROTAGONIST)
-            adversary = acting(ADVERSARY) if cfg.arl.adversary != "none" else None
+            adversary = acting(ADVERSARY) if cfg.arl.adversary != "none" and robot_id is None else None
             if adversary is not None:
                 adversary = explore(adversary, act_dim, cfg.arl.adversary_epsilon, rng)
             try:
@@ -465,11 +496,15 @@ def run(args: ServiceArgs) -> int:
                     current.update(episode=episode_id, episode_tag=ticket,
                                    last_version={PROTAGONIST: 0, ADVERSARY: 0})
                     env.returns = {PROTAGONIST: 0.0, ADVERSARY: 0.0}
+                    if robot_id is not None:  # the episode's weights: the newest now, kept to its end
+                        for slot in shared.slots.values():
+                            slot.refresh(cfg.seed)
                     try:
                         acting_adversary = adversary
                         if adversary is not None and cfg.arl.random_adversary_episode(ticket[1], rng):
                             acting_adversary = explore(adversary, act_dim, 1.0, rng)  # uniform this episode
-                        result = run_episode(env, protagonist, acting_adversary, cfg.arl.draw_adversary_horizon(rng),
+                        h_a = cfg.arl.draw_adversary_horizon(rng) if acting_adversary is not None else 0
+                        result = run_episode(env, protagonist, acting_adversary, h_a,
                                              None, sink,
                                              seed=int(rng.integers(2**31)),
                                              adversary_repeat=cfg.arl.adversary_action_repeat)
@@ -477,6 +512,14 @@ def run(args: ServiceArgs) -> int:
                         with shared.lock:
                             shared.episodes_abandoned += 1
                         break
+                    except HardwareUnavailableError as exc:
+                        say(f"episode {episode_id} abandoned: {exc}")
+                        with shared.lock:
+                            shared.episodes_abandoned += 1
+                        flush_all()
+                        if stop.is_set():
+                            break
+                        continue
                     except EvaluationStartedError:
                         with shared.lock:
                             shared.episodes_abandoned += 1
@@ -494,7 +537,8 @@ def run(args: ServiceArgs) -> int:
                         adversary_steps=result.adversary_steps, protagonist_steps=result.protagonist_steps,
                         adversary_version=current["last_version"][ADVERSARY],
                         protagonist_version=current["last_version"][PROTAGONIST],
-                        actor_steps=total_steps, handover=_handover(result))
+                        actor_steps=total_steps, handover=_handover(result),
+                        **provenance, stop_reason=getattr(env.unwrapped, "stop_reason", ""))
                     with send_lock:
                         episodes_pub.put(encode(report, shape.limits))
                     with shared.lock:
@@ -504,7 +548,7 @@ def run(args: ServiceArgs) -> int:
                 env.close()
 
         threads = [threading.Thread(target=worker, args=(i,), name=f"env-{i}", daemon=True)
-                   for i in range(svc.envs_per_actor)]
+                   for i in range(svc.envs_per_actor if robot_id is None else 1)]
         for t in threads:
             t.start()
         for t in threads:
@@ -520,6 +564,8 @@ def run(args: ServiceArgs) -> int:
             f"{sum(s.swaps for s in shared.slots.values())} weight swaps, dropped {shared.drops.snapshot()}")
         time.sleep(svc.linger_s)  # a closing session drops what is still queued: let it go out first
         token.undeclare()
+        if hw_token is not None:
+            hw_token.undeclare()
     return 0
 
 

@@ -56,6 +56,7 @@ from common.envs.factory import make_env
 from common.envs.starts import eval_starts
 from common.keys import RunKeys
 from common.messages import (
+    ACTOR_KINDS,
     DropCounter,
     EpisodeReport,
     Phase,
@@ -164,6 +165,7 @@ def run(args: ServiceArgs) -> int:
     gone: dict[str, tuple[int, int]] = {}  # actors that left: (credit granted, of it written off)
     last_report_steps: dict[str, int] = {}
     seen: set[tuple[str, int]] = set()
+    hardware: set[str] = set()  # actors on a robot (alive/hardware/<id>, docs/robot.md)
     last_eval: dict[str, Any] = evaluations[-1] if evaluations else {}
 
     def outstanding(actor: str) -> int:
@@ -176,7 +178,8 @@ def run(args: ServiceArgs) -> int:
         free = clock.quota - clock.episodes_in_phase - sum(outstanding(a) for a in credits)
         given = False
         while free > 0:
-            open_ = [a for a in credits if outstanding(a) < svc.envs_per_actor]
+            open_ = [a for a in credits if outstanding(a) < svc.envs_per_actor
+                     and (a not in hardware or clock.phase in svc.robot.phases)]
             if not open_:
                 break
             actor = min(open_, key=lambda a: (outstanding(a), issued.get(a, 0), a))
@@ -384,6 +387,9 @@ def run(args: ServiceArgs) -> int:
                 except ValueError:
                     drops.add("bad_alive_key")
                     continue
+                if service == "hardware":  # a marker beside an actor's token: that actor steps a robot
+                    (hardware.add if kind == zenoh.SampleKind.PUT else hardware.discard)(process_id)
+                    continue
                 if kind == zenoh.SampleKind.PUT:
                     live.setdefault(service, set()).add(process_id)
                     if service == "actor" and process_id in gone:
@@ -463,6 +469,7 @@ def run(args: ServiceArgs) -> int:
                 if counted:
                     counts[f"{r.iteration}/{r.phase}"] += 1
                     totals["counted"] += 1
+                    totals[f"counted_{r.actor_kind}"] = totals.get(f"counted_{r.actor_kind}", 0) + 1
                     reported[r.actor_id] += 1
                 else:
                     totals["uncounted"] += 1
@@ -471,7 +478,8 @@ def run(args: ServiceArgs) -> int:
                        adversary_return=r.adversary_return, success=r.success,
                        adversary_steps=r.adversary_steps, protagonist_steps=r.protagonist_steps,
                        adversary_version=r.adversary_version, protagonist_version=r.protagonist_version,
-                       handover=list(r.handover))
+                       handover=list(r.handover), actor_kind=r.actor_kind, robot_id=r.robot_id,
+                       stop_reason=r.stop_reason)
                 if counted:
                     handovers.append(r.handover)
                 if counted and clock.record(r.iteration, r.phase):
@@ -547,7 +555,7 @@ def run(args: ServiceArgs) -> int:
                     return
                 active.version = weights[keys.weights(PROTAGONIST)][0]
                 changed = True
-            changed |= active.assign(sorted(credits))
+            changed |= active.assign(sorted(a for a in credits if a not in hardware))  # sim evaluation: sim actors
             if active.complete:
                 ev = active.summary()
                 ev["time"] = time.time()
@@ -586,12 +594,13 @@ def run(args: ServiceArgs) -> int:
                     metric("progress", iteration=clock.iteration, phase=EVALUATION if active else clock.phase,
                            episodes_in_phase=clock.episodes_in_phase, transitions_per_s=transitions_per_s(),
                            updates_per_s=updates_per_s(), actors=len(live.get("actor", ())),
-                           versions=versions(), learners={n: dict(s.counters) for n, s in list(learner_status.items())})
+                           versions=versions(), learners={n: dict(s.counters) for n, s in list(learner_status.items())},
+                           **{f"counted_{k}": totals.get(f"counted_{k}", 0) for k in ACTOR_KINDS})
                 if every_flush():
                     metrics.flush()
                 if clock.done and active is None:
                     done_since = done_since or time.monotonic()
-                    others = [s for s, ids in list(live.items()) if ids and s != SERVICE]
+                    others = [s for s, ids in list(live.items()) if ids and s not in (SERVICE, "robot")]
                     if not others:
                         break
                     if time.monotonic() - done_since > EXIT_TIMEOUT_S + 5:
@@ -621,7 +630,8 @@ def finish(run_dir: Any, cfg: Any, evaluations: list[dict[str, Any]], totals: di
     final = evaluations[-1] if evaluations else {}
     summary = {"run_id": cfg.service.run_id, "iterations": cfg.arl.iterations, "counts": dict(counts),
                "episodes": totals, "final_success_rate": final.get("success_rate"),
-               "final_mean_return": final.get("mean_return"), "figures": figures, "done": True}
+               "final_mean_return": final.get("mean_return"), "figures": figures, "done": True,
+               "provenance": {kind: totals.get(f"counted_{kind}", 0) for kind in ACTOR_KINDS}}
     write_json_atomic(run_dir / "summary.json", summary)
     say(f"done: {totals['counted']} episodes counted ({totals['uncounted']} uncounted), final success "
         f"{final.get('success_rate')}")
