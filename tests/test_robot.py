@@ -1,0 +1,317 @@
+"""Robots (docs/robot.md): the driver protocol, the safety layer, the simulated robot as a real process on a
+real Zenoh router (with the run's credentials and access control), and a mixed run of sim and hardware actors."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+import zenoh
+
+from common.credentials import make_credentials
+from common.keys import RunKeys
+from common.kinematics import ArmKinematics
+from common.messages import DecodeError, DropCounter, EncodeError
+from common.robot_protocol import (
+    EStop,
+    JointCommand,
+    JointState,
+    ResetConfirm,
+    decode_robot,
+    encode_robot,
+)
+from common.safety import SafetyLayer
+from common.service_config import RobotConfig, ServiceRunConfig, load_service_config
+from common.zenoh_session import open_session
+from services.actor.hardware import HardwareEnv, RobotLink
+from tests.conftest import free_port
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "configs" / "robot-smoke.yaml"
+RUN = "robot-test"
+ROBOT = "iiwa-test"
+
+
+# --- the protocol ---------------------------------------------------------------------------------------------
+def test_joint_state_round_trips_and_hostile_bytes_are_dropped_with_a_reason() -> None:
+    js = JointState(robot_id="r1", seq=3, time=1.5, positions=(0.1,) * 7, velocities=(0.0,) * 7, command_seq=-1,
+                    state="ready")
+    data = encode_robot(js)
+    assert decode_robot(data, JointState) == js
+    import msgpack
+
+    wire = msgpack.unpackb(data)
+
+    def reason(obj: object, kind: type = JointState) -> str:
+        with pytest.raises(DecodeError) as err:
+            decode_robot(msgpack.packb(obj) if not isinstance(obj, bytes) else obj, kind)
+        return err.value.reason
+
+    assert reason({**wire, "extra": 1}) == "unknown_field"
+    assert reason({k: v for k, v in wire.items() if k != "seq"}) == "missing_field"
+    assert reason({**wire, "schema": 2}) == "bad_version"
+    assert reason({**wire, "state": "flying"}) == "bad_value"
+    assert reason({**wire, "positions": [float("nan")] * 7}) == "non_finite"
+    assert reason({**wire, "velocities": [0.0] * 6}) == "bad_shape"
+    assert reason({**wire, "robot_id": "a/b"}) == "bad_value"
+    assert reason(data, JointCommand) == "unexpected_kind"
+    assert reason(data[:-3]) == "not_msgpack"
+    assert reason(b"\x00" * 20000) == "too_large"
+    with pytest.raises(EncodeError):
+        encode_robot(JointCommand(robot_id="r1", seq=0, time=1.0, deadline=2.0, positions=(float("inf"),) * 7))
+
+
+# --- the safety layer -----------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def kinematics() -> Iterator[ArmKinematics]:
+    kin = ArmKinematics()
+    yield kin
+    kin.close()
+
+
+def test_no_command_ever_leaves_the_limits_over_many_random_policies(kinematics: ArmKinematics) -> None:
+    """Property: 200 random policies x 100 steps (uniform, huge, biased, NaN-sprinkled actions), the arm
+    following each sent target with noise: every target sent satisfies every limit."""
+    from common.envs.disentangle import load_starts
+
+    cfg = RobotConfig()
+    safety = SafetyLayer(cfg, kinematics)
+    starts = load_starts().train
+    rng = np.random.default_rng(0)
+    sent = stopped = 0
+    for policy in range(200):
+        scale = [1.0, 10.0, 1e6][policy % 3]
+        bias = rng.uniform(-1, 1, 7) * (policy % 2)
+        measured = np.array(starts[policy % len(starts)])
+        previous = safety.start_target(measured)
+        for _ in range(100):
+            a = rng.uniform(-1, 1, 7) * scale + bias * scale
+            if rng.random() < 0.02:
+                a[rng.integers(7)] = np.nan if rng.random() < 0.5 else np.inf
+            f = safety.filter(previous + a * 0.02, previous, measured)
+            if f.stop:
+                stopped += 1
+                assert "non_finite" in f.events
+                break
+            assert safety.within(f.target, previous, measured), (policy, f)
+            sent += 1
+            previous = f.target
+            measured = f.target + rng.normal(0, 1e-4, 7)
+    assert sent > 5_000 and stopped > 10
+    c = safety.counts
+    assert c["step_clamped"] > 0 and c["joint_limit"] > 0 and c["workspace"] > 0 and c["non_finite"] == stopped
+
+
+# --- real processes -------------------------------------------------------------------------------------------
+def _env() -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
+
+
+class Rig:
+    """A secure router, the simulated robot (a process), and the run's config, on 127.0.0.1."""
+
+    def __init__(self, tmp: Path, **robot: object) -> None:
+        self.tmp = tmp
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.creds = make_credentials(tmp / "credentials")
+        cfg = yaml.safe_load(SMOKE.read_text())
+        cfg["service"].update(run_id=RUN, credentials=str(self.creds), router_port=self.port)
+        cfg["service"]["robot"].update(robot_id=ROBOT, **robot)
+        self.config_path = tmp / "config.yaml"
+        self.config_path.write_text(yaml.safe_dump(cfg))
+        self.cfg: ServiceRunConfig = load_service_config(self.config_path)
+        self.keys = RunKeys(RUN)
+        self.router = subprocess.Popen([sys.executable, "-m", "services.router", "--listen", self.endpoint,
+                                        "--config", str(self.config_path)], cwd=ROOT, env=_env(),
+                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        self._wait_router()
+        self.robot_log = tmp / "robot.log"
+        self.robot = self._start_robot()
+
+    def _wait_router(self) -> None:
+        assert self.router.stdout is not None
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            line = self.router.stdout.readline()
+            if line.startswith("router: "):
+                return
+        raise AssertionError("the router did not come up")
+
+    def _start_robot(self) -> subprocess.Popen[bytes]:
+        log = self.robot_log.open("ab")
+        return subprocess.Popen([sys.executable, "-m", "services.robot_sim", "--config", str(self.config_path),
+                                 "--connect", self.endpoint, "--run-dir", str(self.tmp)],
+                                cwd=ROOT, env=_env(), stdout=log, stderr=subprocess.STDOUT)
+
+    def session(self, principal: str) -> zenoh.Session:
+        return open_session(self.cfg.service.zenoh_client([self.endpoint], principal))
+
+    def log(self) -> str:
+        return self.robot_log.read_text()
+
+    def close(self) -> None:
+        for proc in (self.robot, self.router):
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in (self.robot, self.router):
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
+
+
+@pytest.fixture
+def rig(tmp_path: Path) -> Iterator[Rig]:
+    r = Rig(tmp_path, auto_confirm_s=0.05, stale_state_s=0.3)
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+def _hardware_env(rig: Rig, session: zenoh.Session, stop: threading.Event, lines: list[str]) -> HardwareEnv:
+    link = RobotLink(session, rig.keys, ROBOT, DropCounter())
+    deadline = time.monotonic() + 30
+    while link.status is None and time.monotonic() < deadline:
+        time.sleep(0.05)  # the driver is up and its status reaches us
+    assert link.status is not None, rig.log()
+    return HardwareEnv(link, rig.cfg.service.robot, rig.cfg.env.kwargs, stop, lines.append)
+
+
+def test_watchdog_both_ways_and_the_robot_holds_within_a_period_when_the_router_dies(rig: Rig) -> None:
+    stop = threading.Event()
+    lines: list[str] = []
+    session = rig.session("hardware_actor")
+    try:
+        env = _hardware_env(rig, session, stop, lines)
+        _, info = env.reset(seed=0)
+        assert info["start"].startswith("train/")
+        # Driver's watchdog: a few commands, then silence -> it holds
+        for _ in range(3):
+            env.step(np.zeros(7))
+        time.sleep(0.3)
+        hold = re.findall(r"watchdog: hold at ([\d.]+): no valid command for ([\d.]+) ms", rig.log())
+        assert hold, rig.log()
+        period_ms = 1000 * rig.cfg.service.robot.period_s
+        limit_ms = period_ms + 1000 * rig.cfg.service.robot.watchdog_margin_s
+        assert limit_ms < float(hold[-1][1]) <= limit_ms + period_ms + 15, hold  # the first tick past the limit
+        # Router killed mid-episode: the actor's episode ends (stale), the driver holds
+        env.reset(seed=1)
+        env.step(np.zeros(7))
+        rig.router.send_signal(signal.SIGKILL)
+        rig.router.wait(timeout=10)
+        killed = time.time()
+        out = env.step(np.full(7, 0.5))
+        assert out[3] and out[4]["stop_reason"] == "stale_state"
+        assert env.stops["stale_state"] == 1
+        time.sleep(0.5)
+        holds = [(float(t), float(gap)) for t, gap in
+                 re.findall(r"watchdog: hold at ([\d.]+): no valid command for ([\d.]+) ms", rig.log())]
+        after = [h for h in holds if h[0] > killed - 0.1]
+        assert after, rig.log()
+        gap = after[0][1]
+        assert gap <= limit_ms + period_ms + 15  # held within one control period of the watchdog's limit
+        rest = re.findall(r"at rest at ([\d.]+), ([\d.]+) ms after the hold", rig.log())
+        assert rest and float(rest[-1][1]) <= period_ms + 1, rest  # at rest by the next period at the latest
+        assert rig.robot.poll() is None  # the driver lives on without its router
+    finally:
+        session.close()
+
+
+def test_estop_is_latched_until_the_operator_releases_it(rig: Rig) -> None:
+    stop = threading.Event()
+    lines: list[str] = []
+    session = rig.session("hardware_actor")
+    operator = rig.session("operator")
+    try:
+        env = _hardware_env(rig, session, stop, lines)
+        env.reset(seed=0)
+        cli = [sys.executable, "-m", "common.cli", "estop", str(rig.config_path), "--connect", rig.endpoint]
+        engaged = subprocess.run([*cli, "--reason", "test"], cwd=ROOT, env=_env(), capture_output=True, text=True,
+                                 timeout=60)
+        assert engaged.returncode == 0, engaged.stdout + engaged.stderr
+        assert f"robot {ROBOT}: estop" in engaged.stdout
+        before = env.link.state
+        assert before is not None and before.state == "estop"
+        out = env.step(np.full(7, 1.0))
+        assert out[3] and out[4]["stop_reason"] == "estop"
+        # a release on the engage key (anyone may publish there) does not release it
+        operator.put(rig.keys.estop_engage, encode_robot(EStop(source="x", time=time.time(), engaged=False,
+                                                               reason="sneaky")))
+        # nor does a confirmation, nor time
+        operator.put(rig.keys.robot(ROBOT, "confirm"),
+                     encode_robot(ResetConfirm(robot_id=ROBOT, reset_seq=env.link.status.reset_seq,  # type: ignore[union-attr]
+                                               time=time.time(), operator="x")))
+        time.sleep(1.0)
+        st = env.link.state
+        assert st is not None and st.state == "estop"
+        assert np.allclose(st.positions, before.positions, atol=1e-3)  # it held (noise 1e-4)
+        released = subprocess.run([*cli, "--release"], cwd=ROOT, env=_env(), capture_output=True, text=True,
+                                  timeout=60)
+        assert released.returncode == 0, released.stdout + released.stderr
+        assert f"robot {ROBOT}: idle" in released.stdout
+        env.reset(seed=2)  # a reset is needed, and works, after the release
+        assert env.step(np.zeros(7))[4].get("stop_reason") is None
+        counters = env.link.status.counters  # type: ignore[union-attr]
+        assert counters["estops"] >= 1 and counters.get("dropped_bad_value", 0) >= 1
+        assert counters.get("dropped_refused_state", 0) >= 1  # the command during the e-stop
+    finally:
+        operator.close()
+        session.close()
+
+
+def test_nan_and_huge_actions_are_stopped_or_clamped_and_counted(rig: Rig) -> None:
+    stop = threading.Event()
+    lines: list[str] = []
+    session = rig.session("hardware_actor")
+    try:
+        env = _hardware_env(rig, session, stop, lines)
+        obs, _ = env.reset(seed=0)
+        obs2, *_ = env.step(np.full(7, 1e9))
+        assert env.safety.counts["step_clamped"] == 1
+        assert np.max(np.abs(obs2 - obs)) < 0.02 + 1e-3  # one step of at most max_step_rad (plus noise)
+        out = env.step(np.array([np.nan] + [0.0] * 6))
+        assert out[3] and out[4]["stop_reason"] == "non_finite_action" and env.safety.counts["non_finite"] == 1
+        assert any("safety: step_clamped" in line for line in lines)
+    finally:
+        session.close()
+
+
+def test_a_mixed_run_of_a_sim_and_a_hardware_actor_counts_exactly_with_provenance(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    t0 = time.monotonic()
+    proc = subprocess.run([sys.executable, "-m", "common.cli", "run", str(SMOKE), "--out", str(out), "--quiet"],
+                          cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=240)
+    took = time.monotonic() - t0
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["counts"] == {"0/adversary": 2, "0/protagonist": 4, "1/adversary": 2, "1/protagonist": 4}
+    prov = summary["provenance"]
+    assert prov["sim"] + prov["hardware"] == 12 and prov["hardware"] >= 1
+    episodes = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()
+                if json.loads(line)["kind"] == "episode"]
+    counted = [e for e in episodes if e["counted"]]
+    assert len(counted) == 12
+    for e in counted:
+        if e["actor_id"] == "hw-actor-0":
+            assert (e["actor_kind"], e["robot_id"], e["phase"], e["adversary_steps"]) == \
+                ("hardware", "iiwa-sim-0", "protagonist", 0)
+        else:
+            assert (e["actor_kind"], e["robot_id"]) == ("sim", "")
+    assert sum(e["actor_kind"] == "hardware" for e in counted) == prov["hardware"]
+    log = (out / "logs" / "robot.log").read_text()
+    assert "ready: 50 Hz" in log and "resets" in log
+    print(f"robot-smoke: {took:.1f} s, provenance {prov}")
