@@ -10,7 +10,8 @@ hardware env of an actor in this process. Prints:
 3. stop latency on e-stop: an e-stop put by another session; from the driver's log, put -> applied, and
    hold -> at rest (``--repeats``);
 4. commands clamped per 1,000 steps of a uniform random policy, by the safety layer alone (kinematic
-   model, no driver), over 10,000 steps from the training starts.
+   model, no driver), over 10,000 steps from the training starts: in episodes of the task's 100 steps,
+   and as one 10,000-step random walk (which reaches the limits and the box).
 """
 
 from __future__ import annotations
@@ -134,20 +135,20 @@ def estop(repeats: int) -> None:
 def clamped_offline(steps: int = 10_000) -> None:
     kin = ArmKinematics()
     try:
-        safety = SafetyLayer(RobotConfig(), kin)
-        rng = np.random.default_rng(0)
         starts = load_starts().train
-        measured = np.array(starts[0])
-        previous = safety.start_target(measured)
-        for i in range(steps):
-            if i % 100 == 0:
-                measured = np.array(starts[(i // 100) % len(starts)])
-                previous = safety.start_target(measured)
-            f = safety.filter(previous + rng.uniform(-1, 1, 7) * 0.02, previous, measured)
-            previous = measured = f.target
-        per = {k: round(v * 1000 / steps, 1) for k, v in safety.counts.items()}
-        print(f"4. safety layer alone, uniform random policy, {steps} steps (episodes of 100 from the training starts, "
-              f"no collisions): per 1,000 steps {per or 'none clamped'}")
+        for episode in (100, steps):
+            safety = SafetyLayer(RobotConfig(), kin)
+            rng = np.random.default_rng(0)
+            measured = previous = np.zeros(7)
+            for i in range(steps):
+                if i % episode == 0:
+                    measured = np.array(starts[(i // episode) % len(starts)])
+                    previous = safety.start_target(measured)
+                f = safety.filter(previous + rng.uniform(-1, 1, 7) * 0.02, previous, measured)
+                previous = measured = f.target
+            per = {k: round(v * 1000 / steps, 1) for k, v in safety.counts.items()}
+            print(f"4. safety layer alone, uniform random policy, {steps} steps in episodes of {episode} from the "
+                  f"training starts (no collisions): clamped or refused per 1,000 steps: {per or 'none'}")
     finally:
         kin.close()
 

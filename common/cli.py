@@ -61,6 +61,12 @@ def _estop(args: argparse.Namespace) -> int:
                  credentials=args.credentials)
 
 
+def _operator(args: argparse.Namespace) -> int:
+    from services.operator import main
+
+    return main(args.run, connect=args.connect, overrides=args.set, credentials=args.credentials)
+
+
 def _credentials(args: argparse.Namespace) -> int:
     from common.credentials import make_credentials
 
@@ -113,6 +119,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="the run's overrides")
     p.add_argument("--credentials", default=None, metavar="DIR", help="the run's credentials folder")
     p.set_defaults(func=_estop)
+
+    p = sub.add_parser("operator", help="the robot operator's terminal: robot states, resets to confirm")
+    p.add_argument("run", help="the run directory (holding its resolved config.yaml) or its config file")
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint of the run's router (default: the one in the config)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="the run's overrides")
+    p.add_argument("--credentials", default=None, metavar="DIR", help="the run's credentials folder (operator)")
+    p.set_defaults(func=_operator)
 
     p = sub.add_parser("credentials", help="make a folder of fresh Zenoh credentials (one per role) for a run")
     p.add_argument("folder", help="where the files go (made 0700; files 0600)")

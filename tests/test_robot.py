@@ -315,3 +315,56 @@ def test_a_mixed_run_of_a_sim_and_a_hardware_actor_counts_exactly_with_provenanc
     log = (out / "logs" / "robot.log").read_text()
     assert "ready: 50 Hz" in log and "resets" in log
     print(f"robot-smoke: {took:.1f} s, provenance {prov}")
+
+
+def test_operator_flow_end_to_end_through_the_consoles_interface(tmp_path: Path) -> None:
+    """No stand-in operator: every reset waits for the person, whom the test plays through the very loop
+    the terminal runs (`run_console`), answering each prompt with Enter."""
+    from common.envs.disentangle import load_starts
+    from services.operator import OperatorConsole, run_console
+
+    rig = Rig(tmp_path, stale_state_s=0.3)
+    session = rig.session("hardware_actor")
+    operator = rig.session("operator")
+    stop = threading.Event()
+    asked: list[tuple[str, str, tuple[float, ...]]] = []
+    shown: list[str] = []
+    try:
+        env = _hardware_env(rig, session, stop, [])
+
+        def read(text: str) -> str:  # the person reads the prompt, does it, presses Enter
+            st = env.link.state
+            assert st is not None
+            asked.append((text, st.state, st.positions))
+            return ""
+
+        console = OperatorConsole(operator, rig.keys, "test-operator")
+        ui = threading.Thread(target=run_console, args=(console, read, shown.append, stop), daemon=True)
+        ui.start()
+        _, info = env.reset(seed=0)
+        text, state, positions = asked[0]
+        assert text == f"robot {ROBOT}: entangle the S at start {info['start']}, then press Enter"
+        assert state == "awaiting_operator"  # the scripted reset got there first
+        k = int(info["start"].split("/")[1])
+        assert np.allclose(positions, load_starts().train[k], atol=1e-3)
+        # a random policy collides within a few steps: a protective stop, cleared only by the person
+        rng = np.random.default_rng(0)
+        for _ in range(300):
+            out = env.step(rng.uniform(-1, 1, 7))
+            if out[4].get("stop_reason") == "protective_stop":
+                break
+            if out[2] or out[3]:
+                env.reset(seed=int(rng.integers(100)))
+        else:
+            raise AssertionError("no protective stop in 300 random steps")
+        env.reset(seed=5)  # waits for the person to clear the stop, then for the next start
+        texts = [a[0] for a in asked]
+        assert f"robot {ROBOT}: protective stop (collision): clear it, then press Enter" in texts
+        assert texts[-1].startswith(f"robot {ROBOT}: entangle the S at start train/")
+        assert any("protective_stop" in line for line in shown) and any("ready" in line for line in shown)
+        assert "protective stop cleared by test-operator" in rig.log()
+    finally:
+        stop.set()
+        operator.close()
+        session.close()
+        rig.close()

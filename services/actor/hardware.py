@@ -167,8 +167,7 @@ class HardwareEnv(gym.Env):
             if ok:
                 break
             st = self.link.status
-            if st is not None and st.reset_seq != seq and st.state in ("idle", "protective_stop") \
-                    and time.monotonic() - sent > 1.0:
+            if st is not None and st.reset_seq != seq and st.state == "idle" and time.monotonic() - sent > 0.25:
                 seq = self.link.reset(q, label, prompt)  # refused (e-stop, since released) or lost: again
                 sent = time.monotonic()
         # a joint state measured after the driver got ready

@@ -108,9 +108,10 @@ class SimRobot:
             self._reset(req)
         for conf in confirms:
             self._confirm(conf)
-        if self.state == "awaiting_operator" and self.cfg.auto_confirm_s is not None and self.reached_at is not None \
-                and now - self.reached_at >= self.cfg.auto_confirm_s:
-            self._ready(f"reset {self.reset_seq} confirmed by the stand-in operator (auto_confirm_s)")
+        if self.state in ("awaiting_operator", "protective_stop") and self.cfg.auto_confirm_s is not None \
+                and self.reached_at is not None and now - self.reached_at >= self.cfg.auto_confirm_s:
+            self._confirm(ResetConfirm(robot_id=self.robot_id, reset_seq=self.reset_seq, time=wall,
+                                       operator="the stand-in operator (auto_confirm_s)"))
         due = [c for at, c in commands if at <= now]
         with inbox.lock:  # commands still in their latency go back, in order
             inbox.commands[:0] = [(at, c) for at, c in commands if at > now]
@@ -168,6 +169,8 @@ class SimRobot:
                 self.counters["protective_stops"] += 1
                 self.say(f"protective stop: collision at {time.time():.4f} (check {k}/{n} of the period)")
                 self._set("protective_stop", "collision")
+                self.prompt = "protective stop (collision): clear it, then confirm"
+                self.reached_at = now  # (the stand-in operator's clock)
                 return
         self.q = self.q + delta
 
@@ -203,7 +206,7 @@ class SimRobot:
     def _reset(self, req: ResetRequest) -> None:
         if req.robot_id != self.robot_id:
             self.drops.add("wrong_robot")
-        elif self.state == "estop":
+        elif self.state in ("estop", "protective_stop"):  # released / cleared by the operator first
             self.drops.add("refused_state")
         elif req.seq <= self.reset_seq:
             self.drops.add("out_of_order")
@@ -222,8 +225,12 @@ class SimRobot:
     def _confirm(self, conf: ResetConfirm) -> None:
         if conf.robot_id != self.robot_id:
             self.drops.add("wrong_robot")
-        elif self.state != "awaiting_operator" or conf.reset_seq != self.reset_seq:
+        elif self.state not in ("awaiting_operator", "protective_stop") or conf.reset_seq != self.reset_seq:
             self.drops.add("unconfirmed")
+        elif self.state == "protective_stop":
+            self.prompt = ""
+            self.say(f"protective stop cleared by {conf.operator}")
+            self._set("idle", f"protective stop cleared by {conf.operator}: a reset is needed")
         else:
             self._ready(f"reset {self.reset_seq} confirmed by {conf.operator}")
 
