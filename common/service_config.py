@@ -49,6 +49,10 @@ class RobotConfig:
         The box (world frame, m) the flange and the S's centre must stay in (forward kinematics).
     reset_speed:
         Joint speed (rad/s) of the scripted reset motion.
+    eval_episodes:
+        At each evaluation round, a hardware actor runs this many deterministic protagonist episodes
+        from the training starts in turn (the reset distribution: the paper's real-world evaluation),
+        reported apart from the sim evaluation (``hardware_evaluations.json``, ``summary.json``).
     reset_timeout_s:
         Longest the hardware actor waits for a reset (and the operator) before giving the episode up.
     auto_confirm_s:
@@ -72,6 +76,7 @@ class RobotConfig:
     workspace_high: list[float] = field(default_factory=lambda: [1.0, 0.7, 1.3])
     reset_speed: float = 0.8
     reset_timeout_s: float = 120.0
+    eval_episodes: int = 0
     auto_confirm_s: float | None = None
 
     @property
@@ -99,6 +104,8 @@ class RobotConfig:
             errors.append("workspace_low/workspace_high: 3 numbers each (x, y, z in m)")
         elif any(lo >= hi for lo, hi in zip(self.workspace_low, self.workspace_high, strict=True)):
             errors.append("workspace_low: must be below workspace_high on every axis")
+        if self.eval_episodes < 0:
+            errors.append(f"eval_episodes: must be 0 or more, got {self.eval_episodes}")
         if self.auto_confirm_s is not None and self.auto_confirm_s < 0:
             errors.append(f"auto_confirm_s: must be null or at least 0, got {self.auto_confirm_s}")
         return errors

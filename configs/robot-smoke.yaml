@@ -1,7 +1,8 @@
 # A simulated robot, one hardware actor on it and one simulated actor, in well under a minute:
 # `arl run configs/robot-smoke.yaml` (docs/robot.md). The hardware actor takes protagonist episodes only
 # (from the reset distribution, no adversary on the robot), in real time at 50 Hz; the simulated robot's
-# stand-in operator confirms each reset after 0.1 s (a person would entangle the S by hand).
+# stand-in operator confirms each reset after 0.1 s (a person would entangle the S by hand). The sim
+# evaluation is the sim actor's; the hardware actor runs 2 evaluation episodes of its own, apart.
 seed: 0
 env:
   id: arl/Disentangle-v0
@@ -45,3 +46,4 @@ service:
     phases: [protagonist]
     control_hz: 50
     auto_confirm_s: 0.1
+    eval_episodes: 2       # at the final evaluation, 2 on the robot from the training starts, reported apart

@@ -312,6 +312,13 @@ def test_a_mixed_run_of_a_sim_and_a_hardware_actor_counts_exactly_with_provenanc
         else:
             assert (e["actor_kind"], e["robot_id"]) == ("sim", "")
     assert sum(e["actor_kind"] == "hardware" for e in counted) == prov["hardware"]
+    # evaluation: the sim round by the sim actor alone; the robot's own 2 episodes from the training starts, apart
+    final = json.loads((out / "evaluations.json").read_text())[-1]
+    assert final["actors"] == {"actor-0": 4} and final["starts"] == 4
+    hw_eval = json.loads((out / "hardware_evaluations.json").read_text())
+    assert [e["start"] for e in hw_eval] == ["train/0", "train/1"]
+    assert {e["robot_id"] for e in hw_eval} == {"iiwa-sim-0"}
+    assert summary["hardware_eval"]["episodes"] == 2
     log = (out / "logs" / "robot.log").read_text()
     assert "ready: 50 Hz" in log and "resets" in log
     print(f"robot-smoke: {took:.1f} s, provenance {prov}")

@@ -154,7 +154,9 @@ class HardwareEnv(gym.Env):
             k = int(self.np_random.integers(len(group)))
             q, label = np.array(group[k]), f"{'train' if start == TRAIN else 'test'}/{k}"
         else:
-            q, label = np.asarray(start, dtype=np.float64).reshape(N_JOINTS), "explicit"
+            q = np.asarray(start, dtype=np.float64).reshape(N_JOINTS)
+            named = [f"train/{i}" for i, s in enumerate(self._starts.train) if np.array_equal(q, s)]
+            label = named[0] if named else "explicit"
         prompt = f"entangle the S at start {label}, then confirm"
         deadline = time.monotonic() + self.cfg.reset_timeout_s
         seq = self.link.reset(q, label, prompt)

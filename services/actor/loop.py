@@ -109,6 +109,9 @@ class Shared:
     eval_taken: set[tuple[int, int]] = field(default_factory=set)
     """``(eval_round, start index)`` evaluation episodes this process has started."""
     eval_episodes: int = 0
+    hardware_eval_episodes: int = 0
+    """A hardware actor's own evaluation episodes per round (``robot.eval_episodes``), from the training
+    starts in turn: jobs with index ``-1 - i``."""
     ticket_pool: dict[tuple[int, str], list[int]] = field(default_factory=dict)
     """Ticket ids the coordinator gave this actor, not started yet, by ``(iteration, phase)``."""
     ticket_used: set[int] = field(default_factory=set)
@@ -136,6 +139,13 @@ class Shared:
         try:
             while not stop.is_set():
                 p = self.phase
+                if p is not None and p.phase in ("evaluation", "done") and p.eval_round > 0:
+                    # a hardware actor's own evaluation episodes of this round (also when the sim round
+                    # was over before this thread looked: the final round is followed by "done")
+                    for i in range(self.hardware_eval_episodes):
+                        if (p.eval_round, -1 - i) not in self.eval_taken:
+                            self.eval_taken.add((p.eval_round, -1 - i))
+                            return EvalJob(p.eval_round, p.eval_version, p.iteration, -1 - i)
                 if p is None or p.phase == "done":
                     return None
                 if p.phase == "evaluation":
@@ -228,6 +238,8 @@ def run(args: ServiceArgs) -> int:
     obs_dim, act_dim, _ = env_dims(cfg)
     shape = run_shape(cfg, obs_dim, act_dim)
     shared = Shared(actor_id)
+    if args.extra.get("robot") is not None:
+        shared.hardware_eval_episodes = svc.robot.eval_episodes
     secret = secrets.token_urlsafe(32)  # binds this actor id at the coordinator: only it gets its ticket ids
     learning_adversary = cfg.arl.adversary == "sac"
     roles_needed = [PROTAGONIST] + ([ADVERSARY] if learning_adversary else [])
@@ -454,11 +466,20 @@ def run(args: ServiceArgs) -> int:
                     slot.refresh(cfg.seed)
                 policy = slot.policy
                 assert policy is not None
-                result = run_episode(env, lambda obs: policy.act(obs, deterministic=True),
-                                     start=eval_starts(env)[job.index])
+                if job.index >= 0:
+                    start, name, start_index = eval_starts(env)[job.index], "eval", job.index
+                else:  # a hardware actor's own: the reset distribution, the training starts in turn
+                    train = env.get_wrapper_attr("train_starts")()
+                    k = (-1 - job.index) % len(train)
+                    start, name, start_index = train[k], f"train/{k}", -1
+                try:
+                    result = run_episode(env, lambda obs: policy.act(obs, deterministic=True), start=start)
+                except HardwareUnavailableError as exc:
+                    say(f"evaluation episode {episode_id} abandoned: {exc}")
+                    return
                 report = EpisodeReport(
                     run_id=svc.run_id, actor_id=actor_id, episode_id=episode_id, iteration=job.iteration,
-                    phase="evaluation", is_eval=True, start="eval", start_index=job.index,
+                    phase="evaluation", is_eval=True, start=name, start_index=start_index,
                     protagonist_return=result.protagonist_return, adversary_return=0.0, success=result.success,
                     terminated=result.terminated, adversary_steps=0,
                     protagonist_steps=result.protagonist_steps, adversary_version=0,

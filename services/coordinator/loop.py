@@ -166,6 +166,9 @@ def run(args: ServiceArgs) -> int:
     last_report_steps: dict[str, int] = {}
     seen: set[tuple[str, int]] = set()
     hardware: set[str] = set()  # actors on a robot (alive/hardware/<id>, docs/robot.md)
+    hardware_evals: list[dict[str, Any]] = []  # their evaluation episodes, kept apart from the sim rounds
+    if (run_dir / "hardware_evaluations.json").is_file():
+        hardware_evals = list(json.loads((run_dir / "hardware_evaluations.json").read_text()))
     last_eval: dict[str, Any] = evaluations[-1] if evaluations else {}
 
     def outstanding(actor: str) -> int:
@@ -436,6 +439,16 @@ def run(args: ServiceArgs) -> int:
                 if (r.actor_id, r.episode_id) in seen:
                     totals["duplicates"] += 1
                     continue
+                if r.is_eval and r.actor_id in hardware:  # on a robot, from the reset distribution: apart
+                    seen.add((r.actor_id, r.episode_id))
+                    hardware_evals.append({"actor_id": r.actor_id, "robot_id": r.robot_id, "start": r.start,
+                                           "iteration": r.iteration, "success": r.success,
+                                           "protagonist_return": r.protagonist_return,
+                                           "protagonist_version": r.protagonist_version,
+                                           "stop_reason": r.stop_reason, "time": time.time()})
+                    write_json_atomic(run_dir / "hardware_evaluations.json", hardware_evals)
+                    metric("hardware_eval_episode", **hardware_evals[-1])
+                    continue
                 if r.is_eval and active is not None and r.start_index not in active.owed.get(r.actor_id, ()):
                     drops.add("not_owed")  # an evaluation start this actor was not given
                     continue
@@ -609,7 +622,7 @@ def run(args: ServiceArgs) -> int:
                         break
                 time.sleep(TICK_S)
             if clock.done and active is None:
-                finish(run_dir, cfg, evaluations, totals, counts, eval_env, say)
+                finish(run_dir, cfg, evaluations, totals, counts, eval_env, say, hardware_evals)
             persist()
             announce()
         finally:
@@ -623,7 +636,7 @@ def run(args: ServiceArgs) -> int:
 
 
 def finish(run_dir: Any, cfg: Any, evaluations: list[dict[str, Any]], totals: dict[str, int],
-           counts: Counter[str], eval_env: Any, say: Any) -> None:
+           counts: Counter[str], eval_env: Any, say: Any, hardware_evals: list[dict[str, Any]] | None = None) -> None:
     """The run's results: evaluations, figures of the final evaluation, and the summary."""
     write_json_atomic(run_dir / "evaluations.json", evaluations)
     figures = write_figures(eval_env, evaluations[-1], run_dir) if evaluations else []
@@ -631,10 +644,19 @@ def finish(run_dir: Any, cfg: Any, evaluations: list[dict[str, Any]], totals: di
     summary = {"run_id": cfg.service.run_id, "iterations": cfg.arl.iterations, "counts": dict(counts),
                "episodes": totals, "final_success_rate": final.get("success_rate"),
                "final_mean_return": final.get("mean_return"), "figures": figures, "done": True,
-               "provenance": {kind: totals.get(f"counted_{kind}", 0) for kind in ACTOR_KINDS}}
+               "provenance": {kind: totals.get(f"counted_{kind}", 0) for kind in ACTOR_KINDS},
+               "hardware_eval": _hardware_eval_summary(hardware_evals or [])}
     write_json_atomic(run_dir / "summary.json", summary)
     say(f"done: {totals['counted']} episodes counted ({totals['uncounted']} uncounted), final success "
         f"{final.get('success_rate')}")
+
+
+def _hardware_eval_summary(episodes: list[dict[str, Any]]) -> dict[str, Any]:
+    """The hardware actors' evaluation episodes (reset distribution, docs/robot.md), apart from the sim's."""
+    n = len(episodes)
+    return {"episodes": n,
+            "success_rate": sum(e["success"] for e in episodes) / n if n else None,
+            "mean_return": sum(e["protagonist_return"] for e in episodes) / n if n else None}
 
 
 def _tensorboard(log_dir: Any) -> Any:
