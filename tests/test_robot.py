@@ -375,3 +375,55 @@ def test_operator_flow_end_to_end_through_the_consoles_interface(tmp_path: Path)
         operator.close()
         session.close()
         rig.close()
+
+
+def test_the_driver_drops_and_counts_every_command_it_must_not_apply() -> None:
+    """The simulated driver's state machine tick by tick: a command that is late, out of order, outside
+    the joint limits, too far for one period, for another robot, or sent before the robot is ready is
+    dropped under its reason, and the arm does not move."""
+    from common.envs.disentangle import Disentangle
+    from services.robot_sim.driver import Inbox, SimRobot
+
+    env = Disentangle()
+    try:
+        cfg = RobotConfig(auto_confirm_s=0.0)
+        robot = SimRobot(cfg, "r1", env, lambda line: None)
+        inbox = Inbox()
+        clock = [100.0]
+
+        def tick() -> JointState:
+            clock[0] += cfg.period_s
+            return robot.tick(clock[0], 1000.0 + clock[0], inbox)
+
+        q0 = robot.q.copy()
+
+        def command(seq: int, positions: np.ndarray, robot_id: str = "r1", deadline: float = 1e6) -> None:
+            inbox.commands.append((0.0, JointCommand(robot_id=robot_id, seq=seq, time=1.0, deadline=deadline,
+                                                     positions=tuple(positions.tolist()))))
+
+        command(1, q0 + 0.01)  # idle: not ready yet
+        tick()
+        assert robot.drops["refused_state"] == 1 and np.array_equal(robot.q, q0)
+        from common.robot_protocol import ResetRequest
+
+        inbox.resets.append(ResetRequest(robot_id="r1", seq=5, time=1.0, positions=tuple(q0.tolist()), label="x",
+                                         operator_prompt="confirm"))
+        for _ in range(3):
+            tick()
+        assert robot.state == "ready", (robot.state, robot.reason)
+        command(10, q0 + 0.01)
+        tick()
+        assert robot.state == "moving" and robot.counters["commands_applied"] == 1
+        moved = robot.q.copy()
+        command(10, q0 + 0.02)  # a repeat
+        command(9, q0 + 0.02)  # older
+        command(11, q0 + 0.02, deadline=1.0)  # late
+        command(12, q0 + 0.2)  # too far for one period (2 periods at max_velocity: 0.06 rad)
+        command(13, np.full(7, 10.0))  # outside the joint limits
+        command(14, q0 + 0.02, robot_id="r2")  # another robot's
+        tick()
+        assert dict(robot.drops.snapshot()) == {"refused_state": 1, "out_of_order": 2, "late": 1, "too_far": 1,
+                                                "outside_limits": 1, "wrong_robot": 1}
+        assert np.allclose(robot.q, moved)  # still at the last valid target
+    finally:
+        env.close()
