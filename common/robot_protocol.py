@@ -61,6 +61,10 @@ ROBOT_DROP_REASONS: Final = (
 )
 
 
+class HardwareUnavailableError(RuntimeError):
+    """A robot that did not get ready (reset, operator) in time, or a hardware actor that is stopping."""
+
+
 @dataclass(frozen=True, slots=True, kw_only=True)
 class JointState:
     """The driver's measurement, published once per control period (ROS: ``sensor_msgs/JointState``)."""
@@ -285,6 +289,7 @@ def encode_robot(msg: RobotMessage) -> bytes:
 
 __all__ = [
     "ACCEPTS_COMMANDS", "DRIVER_STATES", "LIMITS", "MAX_JOINTS", "ROBOT_DROP_REASONS", "ROBOT_KINDS", "ROBOT_SCHEMA",
-    "DriverStatus", "EStop", "JointCommand", "JointState", "ResetConfirm", "ResetRequest", "RobotMessage",
+    "DriverStatus", "EStop", "HardwareUnavailableError", "JointCommand", "JointState", "ResetConfirm",
+    "ResetRequest", "RobotMessage",
     "decode_robot", "decode_robot_or_drop", "encode_robot",
 ]

@@ -34,6 +34,7 @@ from common.kinematics import ArmKinematics
 from common.messages import DropCounter
 from common.robot_protocol import (
     DriverStatus,
+    HardwareUnavailableError,
     JointCommand,
     JointState,
     ResetRequest,
@@ -42,10 +43,6 @@ from common.robot_protocol import (
 )
 from common.safety import SafetyLayer
 from common.service_config import RobotConfig
-
-
-class HardwareUnavailableError(RuntimeError):
-    """The robot did not get ready (reset, operator) within ``reset_timeout_s``, or the actor stops."""
 
 
 class RobotLink:

@@ -47,10 +47,10 @@ from common.messages import (
     decode_or_drop,
     encode,
 )
+from common.robot_protocol import HardwareUnavailableError
 from common.sac.numpy_policy import NumpyPolicy
 from common.service_config import run_shape
 from common.zenoh_session import open_session
-from services.actor.hardware import HardwareEnv, HardwareUnavailableError, RobotLink
 from services.guard import PhaseGate, network_shapes, weights_fit
 from services.runtime import ServiceArgs, env_dims, log, stop_event
 
@@ -386,6 +386,8 @@ def run(args: ServiceArgs) -> int:
 
         def worker(index: int) -> None:
             if robot_id is not None:
+                from services.actor.hardware import HardwareEnv, RobotLink  # pybullet: only on hardware
+
                 hw = HardwareEnv(RobotLink(session, keys, robot_id, shared.drops), svc.robot, cfg.env.kwargs,
                                  stop, say)
                 hardware_envs.append(hw)
