@@ -427,3 +427,15 @@ def test_the_driver_drops_and_counts_every_command_it_must_not_apply() -> None:
         assert np.allclose(robot.q, moved)  # still at the last valid target
     finally:
         env.close()
+
+
+def test_service_actors_may_be_zero_and_the_robot_section_is_checked() -> None:
+    from common.config import ConfigError
+
+    assert load_service_config(SMOKE, ["service.actors=0"]).service.actors == 0  # all actors external
+    with pytest.raises(ConfigError) as info:
+        load_service_config(SMOKE, ["service.robot.hardware_actors=2", "service.robot.phases=[evaluation]",
+                                    "service.robot.workspace_low=[1, 1, 1]"])
+    text = "\n".join(info.value.errors)
+    for key in ("service.robot.hardware_actors", "service.robot.phases", "service.robot.workspace_low"):
+        assert key in text, text

@@ -601,7 +601,7 @@ def test_service_config_rejects_unknown_keys_and_lists_every_error(tmp_path: Pat
     from common.service_config import ServiceConfig, load_service_config
 
     data = yaml.safe_load(SMOKE.read_text())
-    data["service"].update(actors=0, bogus=1, run_id="no/slash", max_lag_steps=-1)
+    data["service"].update(actors=-1, bogus=1, run_id="no/slash", max_lag_steps=-1)
     path = tmp_path / "bad.yaml"
     path.write_text(yaml.safe_dump(data))
     with pytest.raises(ConfigError) as info:
