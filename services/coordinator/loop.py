@@ -56,6 +56,7 @@ from common.envs.factory import make_env
 from common.envs.starts import eval_starts
 from common.keys import RunKeys
 from common.messages import (
+    ACTOR_KINDS,
     DropCounter,
     EpisodeReport,
     Phase,
@@ -164,6 +165,10 @@ def run(args: ServiceArgs) -> int:
     gone: dict[str, tuple[int, int]] = {}  # actors that left: (credit granted, of it written off)
     last_report_steps: dict[str, int] = {}
     seen: set[tuple[str, int]] = set()
+    hardware: set[str] = set()  # actors on a robot (alive/hardware/<id>, docs/robot.md)
+    hardware_evals: list[dict[str, Any]] = []  # their evaluation episodes, kept apart from the sim rounds
+    if (run_dir / "hardware_evaluations.json").is_file():
+        hardware_evals = list(json.loads((run_dir / "hardware_evaluations.json").read_text()))
     last_eval: dict[str, Any] = evaluations[-1] if evaluations else {}
 
     def outstanding(actor: str) -> int:
@@ -176,7 +181,8 @@ def run(args: ServiceArgs) -> int:
         free = clock.quota - clock.episodes_in_phase - sum(outstanding(a) for a in credits)
         given = False
         while free > 0:
-            open_ = [a for a in credits if outstanding(a) < svc.envs_per_actor]
+            open_ = [a for a in credits if outstanding(a) < svc.envs_per_actor
+                     and (a not in hardware or clock.phase in svc.robot.phases)]
             if not open_:
                 break
             actor = min(open_, key=lambda a: (outstanding(a), issued.get(a, 0), a))
@@ -384,6 +390,9 @@ def run(args: ServiceArgs) -> int:
                 except ValueError:
                     drops.add("bad_alive_key")
                     continue
+                if service == "hardware":  # a marker beside an actor's token: that actor steps a robot
+                    (hardware.add if kind == zenoh.SampleKind.PUT else hardware.discard)(process_id)
+                    continue
                 if kind == zenoh.SampleKind.PUT:
                     live.setdefault(service, set()).add(process_id)
                     if service == "actor" and process_id in gone:
@@ -430,6 +439,16 @@ def run(args: ServiceArgs) -> int:
                 if (r.actor_id, r.episode_id) in seen:
                     totals["duplicates"] += 1
                     continue
+                if r.is_eval and r.actor_id in hardware:  # on a robot, from the reset distribution: apart
+                    seen.add((r.actor_id, r.episode_id))
+                    hardware_evals.append({"actor_id": r.actor_id, "robot_id": r.robot_id, "start": r.start,
+                                           "iteration": r.iteration, "success": r.success,
+                                           "protagonist_return": r.protagonist_return,
+                                           "protagonist_version": r.protagonist_version,
+                                           "stop_reason": r.stop_reason, "time": time.time()})
+                    write_json_atomic(run_dir / "hardware_evaluations.json", hardware_evals)
+                    metric("hardware_eval_episode", **hardware_evals[-1])
+                    continue
                 if r.is_eval and active is not None and r.start_index not in active.owed.get(r.actor_id, ()):
                     drops.add("not_owed")  # an evaluation start this actor was not given
                     continue
@@ -463,6 +482,7 @@ def run(args: ServiceArgs) -> int:
                 if counted:
                     counts[f"{r.iteration}/{r.phase}"] += 1
                     totals["counted"] += 1
+                    totals[f"counted_{r.actor_kind}"] = totals.get(f"counted_{r.actor_kind}", 0) + 1
                     reported[r.actor_id] += 1
                 else:
                     totals["uncounted"] += 1
@@ -471,7 +491,8 @@ def run(args: ServiceArgs) -> int:
                        adversary_return=r.adversary_return, success=r.success,
                        adversary_steps=r.adversary_steps, protagonist_steps=r.protagonist_steps,
                        adversary_version=r.adversary_version, protagonist_version=r.protagonist_version,
-                       handover=list(r.handover))
+                       handover=list(r.handover), actor_kind=r.actor_kind, robot_id=r.robot_id,
+                       stop_reason=r.stop_reason)
                 if counted:
                     handovers.append(r.handover)
                 if counted and clock.record(r.iteration, r.phase):
@@ -547,7 +568,7 @@ def run(args: ServiceArgs) -> int:
                     return
                 active.version = weights[keys.weights(PROTAGONIST)][0]
                 changed = True
-            changed |= active.assign(sorted(credits))
+            changed |= active.assign(sorted(a for a in credits if a not in hardware))  # sim evaluation: sim actors
             if active.complete:
                 ev = active.summary()
                 ev["time"] = time.time()
@@ -586,12 +607,13 @@ def run(args: ServiceArgs) -> int:
                     metric("progress", iteration=clock.iteration, phase=EVALUATION if active else clock.phase,
                            episodes_in_phase=clock.episodes_in_phase, transitions_per_s=transitions_per_s(),
                            updates_per_s=updates_per_s(), actors=len(live.get("actor", ())),
-                           versions=versions(), learners={n: dict(s.counters) for n, s in list(learner_status.items())})
+                           versions=versions(), learners={n: dict(s.counters) for n, s in list(learner_status.items())},
+                           **{f"counted_{k}": totals.get(f"counted_{k}", 0) for k in ACTOR_KINDS})
                 if every_flush():
                     metrics.flush()
                 if clock.done and active is None:
                     done_since = done_since or time.monotonic()
-                    others = [s for s, ids in list(live.items()) if ids and s != SERVICE]
+                    others = [s for s, ids in list(live.items()) if ids and s not in (SERVICE, "robot")]
                     if not others:
                         break
                     if time.monotonic() - done_since > EXIT_TIMEOUT_S + 5:
@@ -600,7 +622,7 @@ def run(args: ServiceArgs) -> int:
                         break
                 time.sleep(TICK_S)
             if clock.done and active is None:
-                finish(run_dir, cfg, evaluations, totals, counts, eval_env, say)
+                finish(run_dir, cfg, evaluations, totals, counts, eval_env, say, hardware_evals)
             persist()
             announce()
         finally:
@@ -614,17 +636,27 @@ def run(args: ServiceArgs) -> int:
 
 
 def finish(run_dir: Any, cfg: Any, evaluations: list[dict[str, Any]], totals: dict[str, int],
-           counts: Counter[str], eval_env: Any, say: Any) -> None:
+           counts: Counter[str], eval_env: Any, say: Any, hardware_evals: list[dict[str, Any]] | None = None) -> None:
     """The run's results: evaluations, figures of the final evaluation, and the summary."""
     write_json_atomic(run_dir / "evaluations.json", evaluations)
     figures = write_figures(eval_env, evaluations[-1], run_dir) if evaluations else []
     final = evaluations[-1] if evaluations else {}
     summary = {"run_id": cfg.service.run_id, "iterations": cfg.arl.iterations, "counts": dict(counts),
                "episodes": totals, "final_success_rate": final.get("success_rate"),
-               "final_mean_return": final.get("mean_return"), "figures": figures, "done": True}
+               "final_mean_return": final.get("mean_return"), "figures": figures, "done": True,
+               "provenance": {kind: totals.get(f"counted_{kind}", 0) for kind in ACTOR_KINDS},
+               "hardware_eval": _hardware_eval_summary(hardware_evals or [])}
     write_json_atomic(run_dir / "summary.json", summary)
     say(f"done: {totals['counted']} episodes counted ({totals['uncounted']} uncounted), final success "
         f"{final.get('success_rate')}")
+
+
+def _hardware_eval_summary(episodes: list[dict[str, Any]]) -> dict[str, Any]:
+    """The hardware actors' evaluation episodes (reset distribution, docs/robot.md), apart from the sim's."""
+    n = len(episodes)
+    return {"episodes": n,
+            "success_rate": sum(e["success"] for e in episodes) / n if n else None,
+            "mean_return": sum(e["protagonist_return"] for e in episodes) / n if n else None}
 
 
 def _tensorboard(log_dir: Any) -> Any:
