@@ -62,6 +62,13 @@ class ServiceConfig:
     insecure:
         ``true``: today's open mode, no authentication and no access control (anyone who reaches the
         router can join and publish anything); each process says so in one log line.
+    ticket_lease_s:
+        A ticket is a lease: an actor that holds tickets (or evaluation starts) and shows no progress (no
+        episode report, no transition reaching a learner) for this long, counted while the learners are
+        caught up, loses them to the others and gets no more tickets or credit until it shows progress.
+    learner_stall_s:
+        A learner that owes updates and has made none (or sent no status) for this long is named in the
+        coordinator's status and ``arl run``'s progress line ("waiting for learner_protagonist: ...").
     """
 
     run_id: str = "run"
@@ -80,6 +87,8 @@ class ServiceConfig:
     max_message_bytes: int = DEFAULT_LIMITS.max_message_bytes
     credentials: str | None = None
     insecure: bool = False
+    ticket_lease_s: float = 30.0
+    learner_stall_s: float = 30.0
 
     def validate(self) -> list[str]:
         errors = []
@@ -99,6 +108,9 @@ class ServiceConfig:
             errors.append(f"max_lag_steps: must be 0 (free-running) or more, got {self.max_lag_steps}")
         if not self.status_every_s > 0:
             errors.append(f"status_every_s: must be positive, got {self.status_every_s}")
+        for name in ("ticket_lease_s", "learner_stall_s"):
+            if not getattr(self, name) > 0:
+                errors.append(f"{name}: must be positive (seconds), got {getattr(self, name)}")
         if self.linger_s < 0:
             errors.append(f"linger_s: must be 0 or more, got {self.linger_s}")
         if not 4096 <= self.max_message_bytes <= DEFAULT_LIMITS.max_message_bytes:

@@ -106,7 +106,7 @@ def _progress_line(st: Status) -> str:
             f"{i['phase']:<11} episodes {int(c['episodes_in_phase'])}/{int(c['quota'])}  "
             f"actors {int(c['actors'])}  {c['transitions_per_s']:7.0f} transitions/s  "
             f"{c['updates_per_s']:6.0f} updates/s  staleness {c['staleness_mean']:.1f}  "
-            f"backlog {backlog:.0f}  eval {eval_text}")
+            f"backlog {backlog:.0f}  eval {eval_text}" + "".join(f"  {n}" for n in i.get("notices") or ()))
 
 
 def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: str | Path | None = None,

@@ -53,6 +53,8 @@ UPDATES_PER_TURN = 8
 """Gradient steps between two looks at the queue: ingesting stays prompt while a backlog is paid."""
 REPUBLISH_S = 1.0
 """A learner that has not published for this long sends its current weights again (same version)."""
+MAX_ACTORS_SHOWN = 1024
+"""Most actors (the latest to send) whose ingested count the status carries (``ingested_by_actor``)."""
 DRAIN_S = 1.0
 """After ``done``: how long without a transition before the learner's work is over."""
 
@@ -93,6 +95,7 @@ def run(args: ServiceArgs, role: str) -> int:
     latest: dict[str, Any] = {"phase": None, "value": None, "value_version": -1}
     staleness: list[int] = []
     last_seq: dict[str, int] = {}
+    by_actor: dict[str, int] = {}  # transitions ingested from each actor: the coordinator's sign of its progress
     publish_lock = threading.Lock()
     # Read by status(), which answers queries from the moment its queryable is declared (before the loop).
     rates = {"updates": 0.0, "ingest": 0.0}
@@ -150,7 +153,8 @@ def run(args: ServiceArgs, role: str) -> int:
                                     "staleness_mean": float(np.mean(staleness)) if staleness else 0.0,
                                     "staleness_max": int(max(staleness)) if staleness else 0},
                           dropped=drops.snapshot(),
-                          info={"pid": os.getpid(), "role": role, "losses": dict(agent_losses)})
+                          info={"pid": os.getpid(), "role": role, "losses": dict(agent_losses),
+                                "ingested_by_actor": dict(list(by_actor.items())[-MAX_ACTORS_SHOWN:])})
 
         def on_status_query(query: zenoh.Query) -> None:
             query.reply(keys.status(service, pid), encode(status(), shape.limits))
@@ -224,6 +228,7 @@ def run(args: ServiceArgs, role: str) -> int:
                     drops.add("duplicate")  # this very batch was ingested already (a replay)
                     continue
                 counters["ingested"] += batch.n  # stale ones too: flow control counts them as done
+                by_actor[batch.actor_id] = by_actor.pop(batch.actor_id, 0) + batch.n  # (the newest last)
                 last_ingest = time.monotonic()
                 if svc.max_staleness_versions and (
                         counters["version"] - int(batch.policy_versions.min()) > svc.max_staleness_versions):

@@ -1,0 +1,358 @@
+"""The coordinator's core (:class:`services.coordinator.state.CoordinatorState`) driven directly, in
+milliseconds: no Zenoh, no process, time passed in. The scenarios are the ones that once stalled runs
+(a liveliness flap, an idle actor holding credit, the last ticket holder below the grant threshold, a
+dead actor's tickets, a resume with tickets out) and the liveness of issue #10 (a ticket is a lease; a
+phantom member never holds the phase; a stuck learner is named).
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from common.config import ConfigError
+from common.messages import DropCounter, EpisodeReport, Status, Tickets, Weights
+from common.service_config import load_service_config
+from services.coordinator.state import CoordinatorState, Decisions
+
+SMOKE = Path(__file__).resolve().parents[1] / "configs" / "smoke.yaml"
+LEARNERS = ("learner_protagonist", "learner_adversary")
+BIG = 10**6
+
+
+class Sim:
+    """The core and a faithful stand-in for what the loop feeds it: learners' statuses, actors' reports
+    (run on the ticket ids an actor gets from :meth:`CoordinatorState.tickets_query`, as an actor does)."""
+
+    def __init__(self, *overrides: str, actors: tuple[str, ...] = ("actor-0", "actor-1")) -> None:
+        self.cfg = load_service_config(SMOKE, ["arl.iterations=2", "arl.adversary_episodes=4",
+                                               "arl.protagonist_episodes=4", "service.ticket_lease_s=5",
+                                               "service.learner_stall_s=10", *overrides])
+        ids = itertools.count(1000)
+        self.drops = DropCounter()
+        self.core = CoordinatorState(self.cfg, self.drops, starts=lambda: [0, 1, 2], ticket_id=lambda: next(ids))
+        self.now = 1000.0
+        self.logs: list[str] = []
+        self.metrics: list[tuple[str, dict[str, Any]]] = []
+        self.steps: Counter[str] = Counter()  # each actor's training steps, as it counts them
+        self.used: set[int] = set()
+        self.episodes = itertools.count()
+        self.updates = 0
+        self.backlog = 0.0
+        self.ingested = BIG
+        self.by_actor: dict[str, int] = {}
+        self.feed(self.core.start(self.now))
+        for name in self.core.learners:
+            self.feed(self.core.member_joined(name, name, self.now))
+        self.learners_report()
+        self.core.weights_received(self.core.keys.weights("protagonist"), b"", _weights(1))
+        for actor in actors:
+            self.join(actor)
+
+    def feed(self, d: Decisions | None) -> Decisions | None:
+        if d is not None:
+            self.logs += d.logs
+            self.metrics += d.metrics
+        return d
+
+    def join(self, actor: str) -> None:
+        self.feed(self.core.member_joined("actor", actor, self.now))
+
+    def leave(self, actor: str) -> None:
+        self.feed(self.core.member_left("actor", actor, self.now))
+
+    def learners_report(self) -> None:
+        for name in self.core.learners:
+            self.feed(self.core.learner_status_received(Status(
+                run_id=self.cfg.service.run_id, service=name, process_id=name, time=self.now,
+                counters={"ingested": self.ingested, "backlog": self.backlog, "updates": self.updates,
+                          "version": 1}, dropped={}, info={"ingested_by_actor": dict(self.by_actor)}), self.now))
+
+    def tick(self, dt: float = 0.05, learners: bool = True) -> None:
+        self.now += dt
+        if learners:
+            self.learners_report()
+        self.feed(self.core.tick(self.now))
+
+    def ids(self, actor: str) -> list[int]:
+        """The ticket ids the actor holds unfinished (its private query, with its secret)."""
+        reply = self.core.tickets_query(self.core.keys.tickets(actor), Tickets(
+            run_id=self.cfg.service.run_id, actor_id=actor, secret=f"secret-{actor}", iteration=0,
+            phase="adversary", ids=()))
+        assert reply is not None
+        return [i for i in reply.ids if i not in self.used]
+
+    def episode(self, actor: str, ticket: int | None = None, steps: int = 8) -> None:
+        """One finished training episode of ``actor`` on ``ticket`` (its first unused one by default)."""
+        if ticket is None:
+            ticket = self.ids(actor)[0]
+        self.used.add(ticket)
+        self.steps[actor] += steps
+        iteration, phase, _ = self.core.ticket_view
+        self.feed(self.core.report(_report(self.cfg.service.run_id, actor, ticket, iteration, phase,
+                                           self.steps[actor]), self.now))
+
+    def evaluate(self, actor: str) -> None:
+        active = self.core.active
+        if active is None or active.version is None:
+            return
+        for index in list(active.owed.get(actor, ())):
+            r = _report(self.cfg.service.run_id, actor, 10**9 + next(self.episodes), active.iteration,
+                        "evaluation", self.steps[actor], index)
+            self.feed(self.core.report(r, self.now))
+
+    def work(self, actors: tuple[str, ...], max_ticks: int = 2000, **tick: Any) -> int:
+        """Let ``actors`` do every ticket and start they get until the run is done; the ticks it took."""
+        for n in range(max_ticks):
+            if self.core.finished:
+                return n
+            self.tick(**tick)
+            for actor in actors:
+                if self.core.active is not None:
+                    self.evaluate(actor)
+                else:
+                    for ticket in self.ids(actor):
+                        self.episode(actor, ticket)
+        raise AssertionError(f"not done after {max_ticks} ticks: {self.core.status(self.now).counters}")
+
+    def expected(self) -> dict[str, int]:
+        arl = self.cfg.arl
+        return {f"{i}/{p}": n for i in range(arl.iterations)
+                for p, n in (("adversary", arl.adversary_episodes), ("protagonist", arl.protagonist_episodes))}
+
+
+def _weights(version: int) -> Weights:
+    return Weights(run_id="smoke", role="protagonist", net="policy", version=version,
+                   tensors={"weights.0": np.zeros((2, 2), np.float32)}, meta={})
+
+
+def _report(run_id: str, actor: str, episode_id: int, iteration: int, phase: str, actor_steps: int,
+            start_index: int = -1) -> EpisodeReport:
+    is_eval = phase == "evaluation"
+    return EpisodeReport(
+        run_id=run_id, actor_id=actor, episode_id=episode_id, iteration=iteration, phase=phase,  # type: ignore[arg-type]
+        is_eval=is_eval, start="eval" if is_eval else "train", start_index=start_index, protagonist_return=0.0,
+        adversary_return=0.0, success=False, terminated=False, adversary_steps=4, protagonist_steps=4,
+        adversary_version=0, protagonist_version=1, actor_steps=actor_steps)
+
+
+def test_a_run_of_two_actors_counts_exactly_every_phase() -> None:
+    sim = Sim()
+    sim.work(("actor-0", "actor-1"))
+    assert dict(sim.core.counts) == sim.expected()
+    totals = sim.core.totals
+    assert totals["received"] == totals["counted"] == 16 and totals["uncounted"] == 0
+    assert len(sim.core.evaluations) == 2  # every_iterations: 1
+    assert sim.core.leases_expired == 0
+    assert sim.core.exit_code(sim.now) is None  # the learners and actors are still there
+    for name in ("actor-0", "actor-1", *sim.core.learners):
+        sim.feed(sim.core.member_left("actor" if name.startswith("actor") else name, name, sim.now))
+    assert sim.core.exit_code(sim.now) == 0
+
+
+def test_a_liveliness_flap_gives_up_the_tickets_and_keeps_the_credit() -> None:
+    sim = Sim()
+    sim.tick()
+    sim.tick()  # tickets first, then credit for their holders
+    held = sim.ids("actor-0")
+    assert held and sim.core.credits["actor-0"] > 0
+    granted = sim.core.credits["actor-0"]
+    sim.leave("actor-0")
+    assert "actor-0" not in sim.core.credits and sim.core.credits_dead == granted
+    sim.join("actor-0")  # back: the same process, its steps went on
+    assert sim.core.credits["actor-0"] == granted and sim.core.credits_dead == 0 and sim.core.written_off == 0
+    assert sim.core.outstanding("actor-0") == 0  # its tickets were given up ...
+    sim.tick()
+    assert held[0] not in sim.ids("actor-0")  # ... and it is not asked to run them
+    sim.episode("actor-0", held[0])  # its report from before the flap: received, not counted
+    assert sim.core.totals["uncounted"] == 1 and sim.core.totals["counted"] == 0
+    sim.work(("actor-0", "actor-1"))
+    assert dict(sim.core.counts) == sim.expected()
+
+
+def test_an_idle_actor_gives_back_the_credit_the_last_ticket_holder_needs() -> None:
+    """The stall once seen: an actor with no ticket held credit, and the actor with the phase's last
+    ticket waited below the grant threshold for good."""
+    sim = Sim("service.max_lag_steps=64")
+    sim.ingested = 0  # the learners have ingested nothing yet: the pool is max_lag_steps
+    sim.tick()
+    sim.tick()
+    assert sim.core.credits == {"actor-0": 32, "actor-1": 32}
+    sim.episode("actor-0", steps=1)  # done with 1 step of its 32: idle until its next ticket
+    sim.tick()
+    # Its unused credit went back to the pool, and to the actor that holds a ticket: without that, the
+    # pool would be empty (64 of 64 given) and actor-1 would wait at 32 for as long as actor-0 idles.
+    assert sim.core.credits == {"actor-0": 1, "actor-1": 32 + (64 - 1 - 32)}
+    assert sum(sim.core.credits.values()) <= sim.ingested + 64
+    sim.work(("actor-0", "actor-1"))
+    assert dict(sim.core.counts) == sim.expected()
+
+
+def test_a_dead_actors_tickets_go_to_the_others_and_its_unused_credit_is_written_off() -> None:
+    sim = Sim("service.envs_per_actor=2", "arl.adversary_episodes=8", actors=("actor-0", "actor-1", "actor-2"))
+    sim.tick()
+    sim.tick()
+    sim.episode("actor-2")
+    sim.tick()
+    granted, used = sim.core.credits["actor-2"], sim.steps["actor-2"]
+    assert sim.core.outstanding("actor-2") == 2
+    sim.leave("actor-2")  # killed mid-episode
+    assert sim.core.written_off == granted - used and sim.core.credits_dead == granted
+    for t in sim.ids("actor-0"):
+        sim.episode("actor-0", t)
+    sim.tick()
+    out = {a: sim.core.outstanding(a) for a in ("actor-0", "actor-1")}
+    assert out == {"actor-0": 2, "actor-1": 2}  # actor-0 took up actor-2's
+    assert sum(out.values()) + sim.core.clock.episodes_in_phase == 7  # never more out than the phase needs
+    sim.work(("actor-0", "actor-1"))
+    assert dict(sim.core.counts) == sim.expected() and sim.core.totals["uncounted"] == 0
+
+
+def test_a_resume_with_tickets_out_runs_exactly_the_rest_of_the_phase() -> None:
+    sim = Sim("service.envs_per_actor=2")
+    sim.tick()
+    sim.episode("actor-0")  # one counted; the other tickets are out when it stops
+    assert sim.core.totals["counted"] == 1 and sum(sim.core.outstanding(a) for a in sim.core.credits) == 3
+    saved = sim.core.snapshot()
+    again = Sim("service.envs_per_actor=2")
+    again.core.resume(saved, [])
+    assert again.core.clock.episodes_in_phase == 1 and again.core.seq == saved["seq"] + 1
+    again.tick()
+    assert sum(again.core.outstanding(a) for a in again.core.credits) == 3  # quota - counted, no more
+    again.work(("actor-0", "actor-1"))
+    assert dict(again.core.counts) == again.expected()
+    assert again.core.totals["counted"] == 16 and again.core.totals["uncounted"] == 0
+
+
+# --- liveness: a ticket is a lease ------------------------------------------------------------------------
+
+def test_a_lease_that_runs_out_gives_the_tickets_to_others_with_exact_counts() -> None:
+    sim = Sim("service.envs_per_actor=4")
+    sim.tick()
+    stuck = sim.core.outstanding("actor-1")
+    assert stuck == 2  # fewest first: 2 each
+    for t in sim.ids("actor-0"):
+        sim.episode("actor-0", t)
+    for _ in range(int(5 / 0.05) - 2):  # just under the lease: nothing happens
+        sim.tick()
+    assert sim.core.leases_expired == 0 and sim.core.outstanding("actor-1") == stuck
+    for _ in range(4):
+        sim.tick()
+    assert sim.core.leases_expired == 1 and sim.core.tickets_expired == stuck
+    assert "actor-1" in sim.core.suspended and sim.core.outstanding("actor-1") == 0
+    assert sim.core.outstanding("actor-0") == stuck  # the others got them
+    assert any("lease expired: actor actor-1 held 2 tickets" in line for line in sim.logs)
+    assert [m for m in sim.metrics if m[0] == "lease" and m[1]["event"] == "expired"]
+    status = sim.core.status(sim.now)
+    assert status.counters["leases_expired"] == 1 and status.counters["tickets_expired"] == 2
+    assert status.info["suspended"] == ["actor-1"]
+    sim.work(("actor-0",))
+    assert dict(sim.core.counts) == sim.expected() and sim.core.totals["uncounted"] == 0
+    assert sim.core.issued.get("actor-1", 0) == 0  # suspended: never another ticket
+
+
+def test_a_phantom_member_never_holds_the_phase() -> None:
+    """A liveliness token with no process behind it: it loses its tickets and evaluation starts once its
+    lease runs out, and gets none again; the run completes, counts exact, in bounded time."""
+    sim = Sim(actors=("actor-0", "phantom"))
+    ticks = sim.work(("actor-0",))
+    assert dict(sim.core.counts) == sim.expected() and sim.core.totals["uncounted"] == 0
+    assert sim.core.leases_expired == 1 and sim.core.tickets_expired == 1 and "phantom" in sim.core.suspended
+    assert sim.core.credits["phantom"] == 0  # nothing held back from the pool
+    assert ticks * 0.05 < 5 + 5  # one lease, once: never again, in any phase or evaluation
+    reports = [m for m in sim.metrics if m[0] == "eval"]
+    assert all("phantom" not in m[1]["actors"] for m in reports)
+    for name in ("actor-0", *sim.core.learners):  # everyone real leaves; the phantom's token stays
+        sim.feed(sim.core.member_left("actor" if name == "actor-0" else name, name, sim.now))
+    assert sim.core.exit_code(sim.now) == 0  # not waited for
+
+
+def test_a_member_that_stops_in_an_evaluation_loses_its_starts() -> None:
+    sim = Sim("arl.iterations=1")
+    while sim.core.active is None or sim.core.active.version is None:  # both work through the training
+        sim.tick()
+        for actor in ("actor-0", "actor-1"):
+            for t in sim.ids(actor):
+                sim.episode(actor, t)
+    assert sim.core.active.owed == {"actor-0": [0, 2], "actor-1": [1]}
+    while not sim.core.finished:  # then actor-1 never runs its start
+        sim.tick()
+        sim.evaluate("actor-0")
+        assert sim.now < 1100
+    assert sim.core.eval_starts_expired == 1 and sim.core.tickets_expired == 0
+    assert sim.core.evaluations[-1]["actors"] == {"actor-0": 3}
+
+
+def test_lease_time_does_not_run_while_the_learners_are_behind() -> None:
+    """An actor waiting for credit waits for the learners: no lease runs out meanwhile."""
+    sim = Sim()
+    sim.backlog = 500.0
+    sim.tick()
+    for _ in range(400):  # 20 s of a learner that owes but updates (slowly)
+        sim.updates += 1
+        sim.tick()
+    assert sim.core.leases_expired == 0 and sim.core.outstanding("actor-0") and sim.core.outstanding("actor-1")
+    sim.backlog = 0.0
+    for _ in range(int(5 / 0.05) + 2):
+        sim.tick()
+    assert sim.core.leases_expired == 2  # caught up, and still nobody works: both leases run out
+
+
+def test_transitions_reaching_a_learner_are_progress_and_bring_a_suspended_actor_back() -> None:
+    sim = Sim()
+    sim.tick()
+    for i in range(300):  # 15 s: actor-1 sends transitions (a long episode), actor-0 nothing
+        sim.by_actor["actor-1"] = 10 * (i + 1)
+        sim.tick()
+    assert sim.core.suspended == {"actor-0"}  # transitions are progress: actor-1 keeps its lease
+    sim.by_actor["actor-0"] = 5  # actor-0's flushed transitions arrive: it is back
+    sim.tick()
+    assert sim.core.suspended == set() and any("back: actor actor-0" in line for line in sim.logs)
+    sim.work(("actor-0", "actor-1"))
+    assert dict(sim.core.counts) == sim.expected()
+
+
+def test_a_learner_that_owes_updates_and_makes_none_is_named() -> None:
+    sim = Sim()
+    sim.backlog = 50.0
+    for _ in range(100):  # 5 s of updates: fine
+        sim.updates += 1
+        sim.tick()
+    assert sim.core.notices(sim.now) == []
+    for _ in range(int(10 / 0.05) + 1):  # then 10 s without one
+        sim.tick()
+    notices = sim.core.notices(sim.now)
+    assert len(notices) == 2 and notices[0].startswith("waiting for learner_protagonist: no update for 10 s")
+    assert sim.core.status(sim.now).info["notices"] == notices
+    sim.updates += 1
+    sim.tick()
+    assert sim.core.notices(sim.now) == []
+    sim.backlog = 0.0  # idle and owing nothing: never a notice
+    for _ in range(400):
+        sim.tick()
+    assert sim.core.notices(sim.now) == []
+
+
+def test_a_silent_or_gone_learner_is_named() -> None:
+    sim = Sim()
+    sim.tick()
+    for _ in range(int(10 / 0.05) + 1):
+        sim.tick(learners=False)  # no status from either: frozen
+    assert sim.core.notices(sim.now)[0] == "waiting for learner_protagonist: no update for 10 s (no status)"
+    sim.feed(sim.core.member_left("learner_protagonist", "learner_protagonist", sim.now))
+    assert sim.core.notices(sim.now)[0].endswith("(not connected)")
+    assert sim.core.leases_expired == 0  # the actors wait for the learner: not their fault
+
+
+def test_the_lease_and_stall_settings_are_validated(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(SMOKE.read_text())
+    with pytest.raises(ConfigError, match="ticket_lease_s: must be positive"):
+        load_service_config(bad, ["service.ticket_lease_s=0"])
+    with pytest.raises(ConfigError, match="learner_stall_s: must be positive"):
+        load_service_config(bad, ["service.learner_stall_s=-1"])
