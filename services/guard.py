@@ -9,12 +9,14 @@ its reason in the service's ``status.dropped`` (docs/protocol.md section 7):
   exit) and a ``seq`` more than :data:`MAX_SEQ_JUMP` ahead of the one applied (which would make the real
   announcements look old from then on) are believed only once the coordinator's phase queryable confirms
   them; announcements until then are held (``unconfirmed_done`` / ``seq_jump`` when not confirmed);
-- :class:`SeqSeen`: a transitions batch whose ``(actor, seq)`` was already ingested is dropped
-  (``duplicate``): a replay does not train twice.
+- :class:`SeqSeen`: a transitions batch whose ``(actor, seq)`` and bytes were already ingested is dropped
+  (``duplicate``): a replay does not train twice, and a forged batch that takes a real actor's next
+  ``seq`` does not make the real one look like a replay (issue #10 case 7).
 """
 
 from __future__ import annotations
 
+import hashlib
 import threading
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, Final
@@ -127,14 +129,23 @@ def _reason(msg: PhaseAnnouncement) -> str:
 
 
 class SeqSeen:
-    """Transitions batches already ingested, by ``(actor_id, seq)`` (the role is the learner's own)."""
+    """Transitions batches already ingested, by ``(actor_id, seq)`` and a digest of their bytes (the role is
+    the learner's own).
+
+    A replay is the same bytes again. Keyed by ``(actor_id, seq)`` alone, a batch forged under a real
+    actor's id at a ``seq`` it had not used yet (an actor's leaked credentials can publish under any
+    actor id) made that actor's real batch of the same ``seq`` a "duplicate": the learner stopped
+    ingesting the actor, the credit pool lost what it sent, and the run stalled for good (reproduced:
+    issue #10 case 7, tests/test_attacks.py).
+    """
 
     def __init__(self) -> None:
-        self.seen: dict[str, set[int]] = {}
+        self.seen: dict[str, dict[int, set[bytes]]] = {}
 
-    def first_time(self, actor_id: str, seq: int) -> bool:
-        seen = self.seen.setdefault(actor_id, set())
-        if seq in seen:
+    def first_time(self, actor_id: str, seq: int, data: bytes) -> bool:
+        digests = self.seen.setdefault(actor_id, {}).setdefault(seq, set())
+        digest = hashlib.blake2b(data, digest_size=16).digest()
+        if digest in digests:
             return False
-        seen.add(seq)
+        digests.add(digest)
         return True

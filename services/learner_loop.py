@@ -91,7 +91,7 @@ def run(args: ServiceArgs, role: str) -> int:
     nets = network_shapes(cfg, obs_dim, act_dim)
     admitted: set[str] = set()  # actors named in the coordinator's credits (ever): the only ones ingested
     replays = SeqSeen()
-    inbox: queue.Queue[TransitionBatch] = queue.Queue()
+    inbox: queue.Queue[tuple[TransitionBatch, bytes]] = queue.Queue()  # each batch with its bytes
     latest: dict[str, Any] = {"phase": None, "value": None, "value_version": -1}
     staleness: list[int] = []
     last_seq: dict[str, int] = {}
@@ -105,13 +105,14 @@ def run(args: ServiceArgs, role: str) -> int:
         say(insecure)
     with open_session(svc.zenoh_client(args.connect, service)) as session:
         def on_transitions(sample: zenoh.Sample) -> None:
-            msg = decode_or_drop(sample.payload.to_bytes(), shape, TransitionBatch, drops)
+            data = sample.payload.to_bytes()
+            msg = decode_or_drop(data, shape, TransitionBatch, drops)
             if msg is None:
                 return
             if msg.role != role or keys.actor_of(sample.key_expr) != msg.actor_id:
                 drops.add("wrong_sender")
                 return
-            inbox.put(msg)
+            inbox.put((msg, data))
 
         def on_phase(sample: zenoh.Sample, trusted: bool = False) -> None:
             msg = decode_or_drop(sample.payload.to_bytes(), shape, PhaseAnnouncement, drops)
@@ -216,7 +217,7 @@ def run(args: ServiceArgs, role: str) -> int:
             got = 0
             while True:
                 try:
-                    batch = inbox.get(timeout=0.02 if owed < 1.0 and got == 0 else 0.0)
+                    batch, data = inbox.get(timeout=0.02 if owed < 1.0 and got == 0 else 0.0)
                 except queue.Empty:
                     break
                 got += 1
@@ -224,7 +225,7 @@ def run(args: ServiceArgs, role: str) -> int:
                 if phase_now is not None and phase_now.credits is not None and batch.actor_id not in admitted:
                     drops.add("not_admitted")  # no credit was ever given to it: not an actor of this run
                     continue
-                if not replays.first_time(batch.actor_id, batch.seq):
+                if not replays.first_time(batch.actor_id, batch.seq, data):
                     drops.add("duplicate")  # this very batch was ingested already (a replay)
                     continue
                 counters["ingested"] += batch.n  # stale ones too: flow control counts them as done

@@ -18,6 +18,7 @@ Every loop here is bounded; every session is closed; processes are stopped by PI
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -36,7 +37,7 @@ from common.service_config import ServiceConfig
 from common.zenoh_session import loopback_client_config, open_session
 from services.guard import mlp_shapes
 from services.launch import query_status
-from tests.test_service import ROOT, SMOKE, _env, check_complete_run
+from tests.test_service import ROOT, SMOKE, _env, check_complete_run, learner_counters, transitions_sent
 
 BLOCK = zenoh.CongestionControl.BLOCK
 HUGE = 10**12
@@ -250,3 +251,67 @@ def test_a_done_or_seq_jump_is_believed_only_when_the_coordinator_confirms_it() 
     assert gate.offer(ann(3, "done")) is None
     assert gate.resolve([]) is None and gate.pending()  # no answer yet: asked again later
     assert gate.resolve([ann(3, "done")]) is not None and gate.phase == "done"  # the real end
+
+
+def _forged(keys: RunKeys, actor_id: str, seq: int) -> bytes:
+    """A one-transition protagonist batch under ``actor_id`` (adversary phase: it owes no update)."""
+    n = 1
+    return encode(TransitionBatch(
+        run_id=keys.run_id, role="protagonist", actor_id=actor_id, seq=seq, iteration=0, phase="adversary",
+        episode_ids=np.zeros(n, np.int64), policy_versions=np.zeros(n, np.int64),
+        obs=np.zeros((n, 2), np.float32), actions=np.zeros((n, 2), np.float32), rewards=np.zeros(n, np.float32),
+        next_obs=np.zeros((n, 2), np.float32), terminated=np.zeros(n, bool), truncated=np.zeros(n, bool)))
+
+
+@pytest.mark.slow
+def test_batches_forged_at_a_real_actors_next_seqs_do_not_stall_the_run(tmp_path: Path) -> None:
+    """Issue #10 case 7, reproduced: one-transition batches forged under ``actor-0`` at the seqs it would
+    use next (an actor's leaked credentials may publish under any actor id; here the run is insecure so
+    that the forger can read the seq actor-0 is at) made its real batches "duplicates" (the same
+    ``(actor, seq)``): the protagonist learner stopped ingesting them, and the credit pool lost every
+    transition in them. Enough of them stall a run for good (2,000 forged seqs against a default
+    120-iteration run: no episode counted after iteration 72, every actor out of credit; docs/reliability.md).
+    The learner now tells a replay by its bytes: every real transition is ingested (exactly: what the
+    actors sent, plus the 30 forged ones), only the true replay is a duplicate, the counts are exact."""
+    launcher = _launch(tmp_path, "arl.iterations=30", "service.insecure=true")
+    _wait_counting(tmp_path, launcher)
+    cfg = _cfg(tmp_path)
+    keys = RunKeys(cfg["service"]["run_id"])
+    seqs: list[int] = []
+    with open_session(loopback_client_config(cfg["service"]["router_port"])) as thief:
+        sub = thief.declare_subscriber(keys.transitions("protagonist", "actor-0"),
+                                       lambda s: seqs.append(_seq_of(keys, s.payload.to_bytes())))
+        deadline = time.monotonic() + 60
+        while not seqs and time.monotonic() < deadline:
+            time.sleep(0.01)
+        sub.undeclare()
+        assert seqs, "no batch of actor-0 seen"
+        for seq in range(max(seqs) + 1, max(seqs) + 31):
+            thief.put(keys.transitions("protagonist", "actor-0"), _forged(keys, "actor-0", seq),
+                      congestion_control=BLOCK)
+        replay = _forged(keys, "actor-0", max(seqs) + 30)
+        thief.put(keys.transitions("protagonist", "actor-0"), replay, congestion_control=BLOCK)  # the same bytes
+        time.sleep(1.0)
+    proc = _finish(tmp_path, launcher)
+    check_complete_run(tmp_path, proc)
+    ingested = sum(learner_counters(tmp_path, role)["ingested"] for role in ("protagonist", "adversary"))
+    assert ingested == transitions_sent(tmp_path) + 30  # no real batch lost, each forged one taken once
+    log = (tmp_path / "logs" / "learner_protagonist.log").read_text()
+    assert re.search(r"'duplicate': 1[,}]", log), log[-2000:]  # the replay of the same bytes, and only it
+
+
+def _seq_of(keys: RunKeys, data: bytes) -> int:
+    from common.messages import RunShape, decode_as
+
+    return decode_as(data, RunShape(keys.run_id, 2, 2), TransitionBatch).seq
+
+
+def test_a_replay_is_told_by_its_bytes_so_a_forged_seq_does_not_shadow_the_real_batch() -> None:
+    from services.guard import SeqSeen
+
+    seen = SeqSeen()
+    assert seen.first_time("actor-0", 7, b"forged")
+    assert seen.first_time("actor-0", 7, b"real")  # the real batch of that seq is still ingested
+    assert not seen.first_time("actor-0", 7, b"real")  # a replay of it is not
+    assert not seen.first_time("actor-0", 7, b"forged")
+    assert seen.first_time("actor-1", 7, b"real")

@@ -356,3 +356,4 @@ def test_the_lease_and_stall_settings_are_validated(tmp_path: Path) -> None:
         load_service_config(bad, ["service.ticket_lease_s=0"])
     with pytest.raises(ConfigError, match="learner_stall_s: must be positive"):
         load_service_config(bad, ["service.learner_stall_s=-1"])
+
