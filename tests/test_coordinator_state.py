@@ -357,3 +357,20 @@ def test_the_lease_and_stall_settings_are_validated(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="learner_stall_s: must be positive"):
         load_service_config(bad, ["service.learner_stall_s=-1"])
 
+
+
+def test_a_late_evaluation_report_is_progress() -> None:
+    """An evaluation start that took longer than the lease: its report is not owed any more, but it is work."""
+    sim = Sim("arl.iterations=1")
+    while sim.core.active is None or sim.core.active.version is None:
+        sim.tick()
+        for actor in ("actor-0", "actor-1"):
+            for t in sim.ids(actor):
+                sim.episode(actor, t)
+    owed = list(sim.core.active.owed["actor-1"])
+    while "actor-1" not in sim.core.suspended:
+        sim.tick()
+    assert sim.core.active.owed.get("actor-1", []) == []
+    r = _report(sim.cfg.service.run_id, "actor-1", 10**9, sim.core.active.iteration, "evaluation", 0, owed[0])
+    sim.feed(sim.core.report(r, sim.now))
+    assert sim.drops["not_owed"] == 1 and "actor-1" not in sim.core.suspended

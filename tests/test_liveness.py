@@ -60,7 +60,7 @@ def _finish(launcher: subprocess.Popen[str], timeout_s: float) -> subprocess.Com
 
 @pytest.mark.slow
 def test_a_phantom_liveliness_token_does_not_hold_the_run(tmp_path: Path) -> None:
-    launcher = _launch(tmp_path, "arl.iterations=6", "service.ticket_lease_s=2")
+    launcher = _launch(tmp_path, "arl.iterations=6", "service.ticket_lease_s=3")
     t0 = time.monotonic()
     try:
         _wait_counting(tmp_path, launcher, at_least=1)

@@ -141,6 +141,7 @@ class CoordinatorState:
         self.weights: dict[str, tuple[int, bytes, Weights]] = {}  # key -> (version, raw bytes, decoded)
         # --- liveness ------------------------------------------------------------------------------------
         self.idle: dict[str, float] = {}  # actor -> lease time held without progress
+        self.holding: set[str] = set()  # actors that held work at the last tick
         self.suspended: set[str] = set()  # actors whose lease expired: no tickets, no credit, until progress
         self.worked: set[str] = set()  # actors that showed progress at least once
         self.leases_expired = 0
@@ -246,7 +247,8 @@ class CoordinatorState:
             return self._take()
         active = self.active
         if r.is_eval and active is not None and r.start_index not in active.owed.get(r.actor_id, ()):
-            self.drops.add("not_owed")  # an evaluation start this actor was not given
+            self.drops.add("not_owed")  # an evaluation start this actor was not given (or no more)
+            self._progress(r.actor_id)  # but work of its: a start that took longer than its lease
             return self._take()
         if (not r.is_eval and not self.svc.free_running
                 and r.episode_id not in self.ticket_history.get(r.actor_id, ())):
@@ -550,6 +552,10 @@ class CoordinatorState:
         active = self.active
         holding = [a for a in self.credits if a not in self.suspended and (
             self.outstanding(a) > 0 or (active is not None and active.version is not None and active.owed.get(a)))]
+        for actor in holding:
+            if actor not in self.holding:
+                self.idle[actor] = 0.0  # a lease starts when work is given, not before
+        self.holding = set(holding)
         if not holding or dt <= 0 or not self._caught_up(now):
             return False
         expired = False
