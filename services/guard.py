@@ -9,12 +9,14 @@ its reason in the service's ``status.dropped`` (docs/protocol.md section 7):
   exit) and a ``seq`` more than :data:`MAX_SEQ_JUMP` ahead of the one applied (which would make the real
   announcements look old from then on) are believed only once the coordinator's phase queryable confirms
   them; announcements until then are held (``unconfirmed_done`` / ``seq_jump`` when not confirmed);
-- :class:`SeqSeen`: a transitions batch whose ``(actor, seq)`` was already ingested is dropped
-  (``duplicate``): a replay does not train twice.
+- :class:`SeqSeen`: a transitions batch whose ``(actor, seq)`` and bytes were already ingested is dropped
+  (``duplicate``): a replay does not train twice, and a forged batch that takes a real actor's next
+  ``seq`` does not make the real one look like a replay (issue #10 case 7).
 """
 
 from __future__ import annotations
 
+import hashlib
 import threading
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any, Final
@@ -127,31 +129,45 @@ def _reason(msg: PhaseAnnouncement) -> str:
 
 
 class SeqSeen:
-    """Transitions batches already ingested, by ``(actor_id, seq)`` (the role is the learner's own).
+    """Transitions batches already ingested, by ``(actor_id, seq)`` and a digest of their bytes (the role is
+    the learner's own).
+
+    A replay is the same bytes again. Keyed by ``(actor_id, seq)`` alone, a batch forged under a real
+    actor's id at a ``seq`` it had not used yet (an actor's leaked credentials can publish under any
+    actor id) made that actor's real batch of the same ``seq`` a "duplicate": the learner stopped
+    ingesting the actor, the credit pool lost what it sent, and the run stalled for good (reproduced:
+    issue #10 case 7, tests/test_attacks.py).
 
     Each actor process is a stream of its own, its epoch (``seq >> SEQ_EPOCH_SHIFT``, messages.seq_start):
     :meth:`holes` and :meth:`watermarks` are per stream, so an actor restarted under the same id starts a
-    new one instead of looking like a replay of the old.
+    new one instead of looking like a replay of the old. The whole record is checkpointed with the
+    learner (:meth:`to_json`), so a batch an actor sends again after a learner restart is still a
+    duplicate if the checkpoint holds it.
     """
 
     def __init__(self) -> None:
-        self.seen: dict[str, set[int]] = {}
+        self.seen: dict[str, dict[int, set[bytes]]] = {}
         self._top: dict[tuple[str, int], int] = {}
         self._count: dict[tuple[str, int], int] = {}
         self._prefix: dict[tuple[str, int], int] = {}
 
-    def first_time(self, actor_id: str, seq: int) -> bool:
-        seen = self.seen.setdefault(actor_id, set())
-        if seq in seen:
+    def first_time(self, actor_id: str, seq: int, data: bytes) -> bool:
+        return self._add(actor_id, seq, hashlib.blake2b(data, digest_size=16).digest())
+
+    def _add(self, actor_id: str, seq: int, digest: bytes) -> bool:
+        by_seq = self.seen.setdefault(actor_id, {})
+        digests = by_seq.setdefault(seq, set())
+        if digest in digests:
             return False
-        seen.add(seq)
-        stream = (actor_id, seq >> SEQ_EPOCH_SHIFT)
-        self._top[stream] = max(seq, self._top.get(stream, -1))
-        self._count[stream] = self._count.get(stream, 0) + 1
+        if not digests:  # a seq seen for the first time (whatever its bytes): the stream's counts
+            stream = (actor_id, seq >> SEQ_EPOCH_SHIFT)
+            self._top[stream] = max(seq, self._top.get(stream, -1))
+            self._count[stream] = self._count.get(stream, 0) + 1
+        digests.add(digest)
         return True
 
     def holes(self) -> int:
-        """Batches not (yet) seen below the newest one seen, over all streams: lost in transit, or still to come."""
+        """Seqs not (yet) seen below the newest one seen, over all streams: lost in transit, or still to come."""
         return sum(top - (epoch << SEQ_EPOCH_SHIFT) + 1 - self._count[(actor, epoch)]
                    for (actor, epoch), top in self._top.items())
 
@@ -171,16 +187,18 @@ class SeqSeen:
             self._prefix[stream] = out[actor] = w
         return out
 
-    def to_json(self) -> dict[str, list[int]]:
-        """What a learner checkpoints, so that a batch ingested before a restart is still a duplicate after."""
-        return {actor: sorted(seqs) for actor, seqs in self.seen.items()}
+    def to_json(self) -> dict[str, dict[str, list[str]]]:
+        """What a learner checkpoints: per actor, per seq, the hex digests of the batches ingested."""
+        return {actor: {str(seq): sorted(d.hex() for d in digests) for seq, digests in by_seq.items()}
+                for actor, by_seq in self.seen.items()}
 
     @classmethod
     def from_json(cls, data: Any) -> SeqSeen:
         seen = cls()
-        if not isinstance(data, dict):
-            raise ValueError(f"checkpointed seen batches: a mapping of actor id to seqs, not {type(data).__name__}")
-        for actor, seqs in data.items():
-            for seq in seqs:
-                seen.first_time(str(actor), int(seq))
+        if not isinstance(data, dict) or not all(isinstance(v, dict) for v in data.values()):
+            raise ValueError("checkpointed seen batches: a mapping of actor id to {seq: [digest, ...]}")
+        for actor, by_seq in data.items():
+            for seq, digests in by_seq.items():
+                for digest in digests:
+                    seen._add(str(actor), int(seq), bytes.fromhex(digest))
         return seen

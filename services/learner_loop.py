@@ -58,6 +58,8 @@ UPDATES_PER_TURN = 8
 """Gradient steps between two looks at the queue: ingesting stays prompt while a backlog is paid."""
 REPUBLISH_S = 1.0
 """A learner that has not published for this long sends its current weights again (same version)."""
+MAX_ACTORS_SHOWN = 1024
+"""Most actors (the latest to send) whose ingested count the status carries (``ingested_by_actor``)."""
 DRAIN_S = 1.0
 """After ``done``: how long without a transition before the learner's work is over."""
 
@@ -81,6 +83,7 @@ def run(args: ServiceArgs, role: str) -> int:
                                 "version": 0, "value_version": 0, "batches": 0, "seq_gaps": 0}
     owed = 0.0
     replays = SeqSeen()
+    by_actor: dict[str, int] = {}  # transitions ingested from each actor: the coordinator's sign of its progress
     durable: dict[str, int] = {}  # per actor: what the newest checkpoint set holds (SeqSeen.watermarks)
     incarnation = secrets.token_hex(8)  # new at every start: actors see a restart by it
     if (found := latest_set(ckpt_dir)) is not None:  # resume from the newest intact set, all of it
@@ -91,6 +94,7 @@ def run(args: ServiceArgs, role: str) -> int:
         counters.update(saved["counters"])
         owed = float(saved["owed"])
         replays = SeqSeen.from_json(saved.get("seen", {}))
+        by_actor.update(saved.get("by_actor", {}))
         durable.update(replays.watermarks())
         say(f"resumed from {found.path}: {counters['updates']} updates, version {counters['version']}")
 
@@ -98,7 +102,7 @@ def run(args: ServiceArgs, role: str) -> int:
     gate = PhaseGate(drops)
     nets = network_shapes(cfg, obs_dim, act_dim)
     admitted: set[str] = set()  # actors named in the coordinator's credits (ever): the only ones ingested
-    inbox: queue.Queue[TransitionBatch] = queue.Queue()
+    inbox: queue.Queue[tuple[TransitionBatch, bytes]] = queue.Queue()  # each batch with its bytes
     latest: dict[str, Any] = {"phase": None, "value": None, "value_version": -1}
     staleness: list[int] = []
     publish_lock = threading.Lock()
@@ -110,13 +114,14 @@ def run(args: ServiceArgs, role: str) -> int:
         say(insecure)
     with open_session(svc.zenoh_client(args.connect, service)) as session:
         def on_transitions(sample: zenoh.Sample) -> None:
-            msg = decode_or_drop(sample.payload.to_bytes(), shape, TransitionBatch, drops)
+            data = sample.payload.to_bytes()
+            msg = decode_or_drop(data, shape, TransitionBatch, drops)
             if msg is None:
                 return
             if msg.role != role or keys.actor_of(sample.key_expr) != msg.actor_id:
                 drops.add("wrong_sender")
                 return
-            inbox.put(msg)
+            inbox.put((msg, data))
 
         def on_phase(sample: zenoh.Sample, trusted: bool = False) -> None:
             msg = decode_or_drop(sample.payload.to_bytes(), shape, PhaseAnnouncement, drops)
@@ -159,6 +164,7 @@ def run(args: ServiceArgs, role: str) -> int:
                                     "staleness_max": int(max(staleness)) if staleness else 0},
                           dropped=drops.snapshot(),
                           info={"pid": os.getpid(), "role": role, "losses": dict(agent_losses),
+                                "ingested_by_actor": dict(list(by_actor.items())[-MAX_ACTORS_SHOWN:]),
                                 "incarnation": incarnation,
                                 # per actor, the last batch seq its newest checkpoint set holds (with every
                                 # one before it): actors keep what is above it, and send it again when the
@@ -195,7 +201,8 @@ def run(args: ServiceArgs, role: str) -> int:
 
         def checkpoint() -> None:
             # One set: weights + optimiser, replay, counters, and what was ingested from whom, of one moment.
-            learner = {"counters": counters, "owed": owed, "time": time.time(), "seen": replays.to_json()}
+            learner = {"counters": counters, "owed": owed, "time": time.time(), "seen": replays.to_json(),
+                       "by_actor": by_actor}
             writers: dict[str, Callable[[Path], None]] = {
                 "agent.npz": agent.save_checkpoint,
                 "learner.json": lambda path: write_json_atomic(path, learner)}
@@ -241,7 +248,7 @@ def run(args: ServiceArgs, role: str) -> int:
             got = 0
             while True:
                 try:
-                    batch = inbox.get(timeout=0.02 if owed < 1.0 and got == 0 else 0.0)
+                    batch, data = inbox.get(timeout=0.02 if owed < 1.0 and got == 0 else 0.0)
                 except queue.Empty:
                     break
                 got += 1
@@ -249,10 +256,11 @@ def run(args: ServiceArgs, role: str) -> int:
                 if phase_now is not None and phase_now.credits is not None and batch.actor_id not in admitted:
                     drops.add("not_admitted")  # no credit was ever given to it: not an actor of this run
                     continue
-                if not replays.first_time(batch.actor_id, batch.seq):
+                if not replays.first_time(batch.actor_id, batch.seq, data):
                     drops.add("duplicate")  # this very batch was ingested already (a replay)
                     continue
                 counters["ingested"] += batch.n  # stale ones too: flow control counts them as done
+                by_actor[batch.actor_id] = by_actor.pop(batch.actor_id, 0) + batch.n  # (the newest last)
                 last_ingest = time.monotonic()
                 if svc.max_staleness_versions and (
                         counters["version"] - int(batch.policy_versions.min()) > svc.max_staleness_versions):
