@@ -21,6 +21,11 @@ def _report(args: argparse.Namespace) -> int:
     target = Path(args.path)
     if not target.is_dir():
         raise FileNotFoundError(f"{target}: not a run directory or a set of runs")
+    if (target / "reproduce.json").exists():  # a set of arl reproduce: its report.md and figures
+        from common.arl.report import set_report
+
+        print(set_report(target))
+        return 0
     if (target / "config.yaml").exists():
         written = [str(target / name) for name in run_figures(target)]
     else:
@@ -32,6 +37,14 @@ def _report(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"{target}: no evaluations found (metrics.jsonl / evaluations.json)")
     print("\n".join(written))
     return 0
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    from common.arl.reproduce import reproduce
+
+    return reproduce(args.table, out=args.out or f"runs/reproduce-{args.table}", seeds=args.seeds,
+                     episodes=args.episodes, jobs=args.jobs, train=args.train, layouts=args.layout,
+                     methods=args.methods, extra=args.set, quiet=args.quiet)
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -104,8 +117,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_credentials)
 
     p = sub.add_parser("report", help="draw the figures of a run, or of a set of runs, from their saved files")
-    p.add_argument("path", help="a run directory (with config.yaml) or a directory of METHOD-seedN runs")
+    p.add_argument("path", help="a run directory (with config.yaml), a set of arl reproduce (report.md and its "
+                                "figures), or a directory of METHOD-seedN runs")
     p.set_defaults(func=_report)
+
+    p = sub.add_parser("reproduce", help="run every method x seed of one of the paper's tables and write its report")
+    p.add_argument("table", choices=["maze", "disentangle"],
+                   help="maze: Table III (SAC, RA, RA-hold, ASAC10/100/1000, default and paper adversary) on each "
+                        "layout; disentangle: SAC vs ASAC10 with H_A = 1, 5, 10 at a CPU budget")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, help="seeds (default: 0-4 maze, 0 1 disentangle)")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="episodes per run, the same for every method (default: 4000 maze, 1000 disentangle)")
+    p.add_argument("--jobs", type=int, default=1, help="runs at once, each in its own processes (default 1)")
+    p.add_argument("--out", default=None, help="the set's directory (default: runs/reproduce-TABLE)")
+    p.add_argument("--train", action="store_true", help="run each with arl train (one process), not arl run")
+    p.add_argument("--layout", action="append", default=None, metavar="NAME",
+                   help="maze layouts to run (repeatable; default: every one the project ships)")
+    p.add_argument("--methods", nargs="+", default=None, help="a subset of the table's methods (default: all)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="a config override applied to every run (repeatable)")
+    p.add_argument("--quiet", action="store_true", help="no progress")
+    p.set_defaults(func=_reproduce)
 
     p = sub.add_parser("demo", help="step both of the paper's environments and write pictures of them")
     p.add_argument("--out", default="runs/demo", help="where the pictures go (default: runs/demo)")

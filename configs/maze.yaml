@@ -11,7 +11,7 @@ arl:
   adversary_episodes: 10
   protagonist_episodes: 10
   iterations: 200
-  # Extensions (docs/algorithm.md; scripts/maze_experiment.py's ASAC-paper turns them off): the adversary
+  # Extensions (docs/algorithm.md; arl reproduce maze's ASAC*-paper turn them off): the adversary
   # holds each action for 10 steps, so its random exploration travels along corridors.
   adversary_action_repeat: 10
 protagonist:

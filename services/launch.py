@@ -31,6 +31,7 @@ from common.keys import RunKeys
 from common.messages import RunShape, Status, decode_as
 from common.service_config import ServiceRunConfig, load_service_config
 from common.zenoh_session import endpoint, open_session
+from services.progress import RunProgress, summary_table
 from services.runtime import PARENT_PID_ENV
 
 STOP_TIMEOUT_S = 15.0
@@ -96,17 +97,18 @@ def query_status(session: Any, keys: RunKeys, service: str | None = None, timeou
     return out
 
 
-def _progress_line(st: Status) -> str:
+def _progress_line(st: Status, notice: str | None = None) -> str:
     c, i = st.counters, st.info
     ev = i.get("last_eval") or {}
     eval_text = f"{ev.get('success_rate', 0):.2f} (it {ev.get('iteration')})" if ev else "-"
     learners = i.get("learners", {})
     backlog = sum(v.get("backlog", 0) for v in learners.values())
+    notice = notice or i.get("notice")
     return (f"iteration {int(c['iteration'])}/{i['iterations']} "
             f"{i['phase']:<11} episodes {int(c['episodes_in_phase'])}/{int(c['quota'])}  "
             f"actors {int(c['actors'])}  {c['transitions_per_s']:7.0f} transitions/s  "
             f"{c['updates_per_s']:6.0f} updates/s  staleness {c['staleness_mean']:.1f}  "
-            f"backlog {backlog:.0f}  eval {eval_text}")
+            f"backlog {backlog:.0f}  eval {eval_text}" + (f"  {notice}" if notice else ""))
 
 
 def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: str | Path | None = None,
@@ -130,6 +132,8 @@ def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: st
     if (insecure := svc.security_line()) is not None:
         print(f"arl run: {insecure}", file=sys.stderr, flush=True)  # even with --quiet
     children: list[Child] = []
+    progress: RunProgress | None = None
+    started = time.monotonic()
     router = _start("router", "services.router", ["--listen", ep, "--config", str(resolved)], logs)
     interrupted = False
 
@@ -152,6 +156,8 @@ def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: st
         for i in range(svc.actors):
             children.append(_start(f"actor-{i}", "services.actor", [*common_args, "--id", f"actor-{i}"], logs))
         say(f"arl run: {len(children)} services on {ep}, run id {svc.run_id!r}, files in {run_dir}")
+        progress = RunProgress(cfg.arl.iterations * (cfg.arl.adversary_episodes + cfg.arl.protagonist_episodes),
+                               quiet=quiet)
         coordinator = next(c for c in children if c.name == "coordinator")
         reported: set[str] = set()
         with open_session(svc.zenoh_client([ep], "observer")) as session:
@@ -161,20 +167,25 @@ def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: st
                 for c in children:
                     if c.process.poll() is not None and c.name not in reported:
                         reported.add(c.name)
-                        say(f"  {c.name} exited with {c.process.returncode}")
+                        progress.note(f"  {c.name} exited with {c.process.returncode}")
                 if not quiet and time.monotonic() - last_line > 1.0:
                     last_line = time.monotonic()
                     for st in query_status(session, keys, "coordinator", timeout_s=0.5):
-                        say("  " + _progress_line(st))
+                        progress.update(st, _progress_line(st))
                 time.sleep(0.1)
+        progress.close()
         # The coordinator has finished: the others have left (or are about to).
         deadline = time.monotonic() + STOP_TIMEOUT_S
         while time.monotonic() < deadline and any(c.process.poll() is None for c in children):
             time.sleep(0.1)
     except KeyboardInterrupt:
         interrupted = True
+        if progress is not None:
+            progress.close()
         say("arl run: stopping every service ...")
     finally:
+        if progress is not None:
+            progress.close()
         signal.signal(signal.SIGTERM, previous)
         signal.signal(signal.SIGINT, previous_int)
         _stop(children)
@@ -185,10 +196,7 @@ def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: st
     summary_path = run_dir / "summary.json"
     if summary_path.is_file() and not interrupted:
         summary = json.loads(summary_path.read_text())
-        say(f"arl run: done. episodes counted per phase {summary['counts']}; final success rate "
-            f"{summary['final_success_rate']}, mean return {summary['final_mean_return']}")
-        say(f"  files in {run_dir}: config.yaml, metrics.jsonl, evaluations.json, {', '.join(summary['figures'])}, "
-            f"checkpoints/, logs/; exit codes {codes}")
+        say(summary_table(summary, run_dir, time.monotonic() - started, codes))
     else:
         say(f"arl run: {'interrupted' if interrupted else 'ended without a summary'}; exit codes {codes}")
     if interrupted:

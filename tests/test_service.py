@@ -16,6 +16,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 import zenoh
@@ -186,6 +187,25 @@ def check_tensorboard(out: Path) -> None:
     evals = [m for m in metrics(out) if m["kind"] == "eval"]
     points = board.Scalars("eval/success_rate")
     assert [p.value for p in points] == pytest.approx([m["success_rate"] for m in evals])
+    # per role, from the learners' status: SAC's metrics once it has updated, its counters always
+    for role in ("protagonist", "adversary"):
+        assert {f"{role}/{name}" for name in ("updates_per_s", "replay_size", "staleness_mean")} <= tags, role
+        if learner_counters(out, role)["updates"] > 0:
+            assert {f"{role}/{name}" for name in ("critic_loss", "actor_loss", "alpha_loss", "value_loss", "qf_mean",
+                                                  "alpha", "entropy")} <= tags, role
+            assert board.Scalars(f"{role}/alpha")[-1].value > 0
+    assert board.Scalars("protagonist/replay_size")[-1].value > 0
+    # per phase: the adversary's mean return and the protagonist's success, over each phase's counted episodes
+    episodes = [m for m in metrics(out) if m["kind"] == "episode" and m["counted"]]
+    for phase in ("adversary", "protagonist"):
+        ended = sorted({m["iteration"] for m in episodes if m["phase"] == phase})
+        want_success = [np.mean([m["success"] for m in episodes if (m["iteration"], m["phase"]) == (it, phase)])
+                        for it in ended]
+        assert [p.value for p in board.Scalars(f"phase/{phase}/protagonist_success")] == pytest.approx(want_success)
+        want_return = [np.mean([m["adversary_return"] for m in episodes
+                                if (m["iteration"], m["phase"]) == (it, phase) and m["adversary_steps"]])
+                       for it in ended]
+        assert [p.value for p in board.Scalars(f"phase/{phase}/adversary_return")] == pytest.approx(want_return)
 
 
 @pytest.mark.slow

@@ -197,6 +197,8 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
                "final_success_rate": final["success_rate"], "final_mean_return": final["mean_return"],
                "figures": figures}
     (run_dir / "results.json").write_text(json.dumps(summary, indent=1))
+    (run_dir / "checkpoints" / PROTAGONIST).mkdir(parents=True, exist_ok=True)  # as arl run's, for later trials
+    protagonist.agent.save_checkpoint(run_dir / "checkpoints" / PROTAGONIST / "agent.npz")
     if not quiet:
         print(f"done: {episode} episodes, {env_steps} env steps in {wall:.1f} s; final success rate from "
               f"{len(final['per_start'])} test starts {final['success_rate']:.2f}; results in {run_dir}")

@@ -34,7 +34,6 @@ One loop (:func:`run`), ticking every ~20 ms; the Zenoh callbacks only decode-or
 from __future__ import annotations
 
 import hmac
-import importlib.util
 import json
 import os
 import queue
@@ -69,6 +68,7 @@ from common.messages import (
 from common.sac.numpy_policy import NumpyValue
 from common.service_config import run_shape
 from common.zenoh_session import open_session
+from services.coordinator.board import Board
 from services.coordinator.evaluation import EVALUATION, EvalRound
 from services.guard import network_shapes, weights_fit
 from services.runtime import Every, ServiceArgs, env_dims, log, stop_event, write_json_atomic
@@ -189,15 +189,13 @@ def run(args: ServiceArgs) -> int:
         return given
 
     metrics = (run_dir / "metrics.jsonl").open("a")
-    board = _tensorboard(run_dir / "tensorboard")
+    board = Board(run_dir / "tensorboard")
+    this_phase: dict[str, list[Any]] = {"adversary_return": [], "success": []}  # counted episodes, for the board
 
     def metric(kind: str, **fields: Any) -> None:
         metrics.write(json.dumps({"kind": kind, "time": time.time(), **fields}) + "\n")
-        if board is not None and kind in ("eval", "progress"):
-            step = totals["counted"]
-            for name, value in fields.items():
-                if isinstance(value, (int, float)) and not isinstance(value, bool):
-                    board.add_scalar(f"{kind}/{name}", value, step)
+        if kind in ("eval", "progress"):
+            board.scalars(kind, fields, totals["counted"])
 
     if (insecure := svc.security_line()) is not None:
         say(insecure)
@@ -474,6 +472,9 @@ def run(args: ServiceArgs) -> int:
                        handover=list(r.handover))
                 if counted:
                     handovers.append(r.handover)
+                    if r.adversary_steps:
+                        this_phase["adversary_return"].append(r.adversary_return)
+                    this_phase["success"].append(r.success)
                 if counted and clock.record(r.iteration, r.phase):
                     changed = True
                     issued.clear()  # tickets are per (iteration, phase)
@@ -481,6 +482,9 @@ def run(args: ServiceArgs) -> int:
                     ticket_ids.clear()
                     voided.clear()
                     ended = f"{r.iteration}/{r.phase}"
+                    board.phase(r.phase, this_phase["adversary_return"], this_phase["success"], totals["counted"])
+                    this_phase["adversary_return"].clear()
+                    this_phase["success"].clear()
                     metric("phase", iteration=clock.iteration, phase=clock.phase, versions=versions(),
                            ended=ended, ended_episodes=counts[ended])
                     say(f"phase -> iteration {clock.iteration}, {clock.phase}; {ended} ended with "
@@ -551,6 +555,7 @@ def run(args: ServiceArgs) -> int:
             if active.complete:
                 ev = active.summary()
                 ev["time"] = time.time()
+                ev["episode"] = totals["counted"]  # exact: nobody trains while a round runs
                 ev["instruments"] = instruments()
                 evaluations.append(ev)
                 write_json_atomic(run_dir / "evaluations.json", evaluations)  # here, not in the state: it grows
@@ -583,6 +588,7 @@ def run(args: ServiceArgs) -> int:
                     announce()
                 run_eval()
                 if every_progress():
+                    board.learners(dict(learner_status), totals["counted"])
                     metric("progress", iteration=clock.iteration, phase=EVALUATION if active else clock.phase,
                            episodes_in_phase=clock.episodes_in_phase, transitions_per_s=transitions_per_s(),
                            updates_per_s=updates_per_s(), actors=len(live.get("actor", ())),
@@ -605,8 +611,7 @@ def run(args: ServiceArgs) -> int:
             announce()
         finally:
             metrics.close()
-            if board is not None:
-                board.close()
+            board.close()
             eval_env.close()
             time.sleep(svc.linger_s)
             token.undeclare()
@@ -625,15 +630,6 @@ def finish(run_dir: Any, cfg: Any, evaluations: list[dict[str, Any]], totals: di
     write_json_atomic(run_dir / "summary.json", summary)
     say(f"done: {totals['counted']} episodes counted ({totals['uncounted']} uncounted), final success "
         f"{final.get('success_rate')}")
-
-
-def _tensorboard(log_dir: Any) -> Any:
-    """A TensorBoard writer when ``tensorboard`` is installed (it is not a dependency), else None."""
-    if importlib.util.find_spec("tensorboard") is None:
-        return None
-    from torch.utils.tensorboard import SummaryWriter  # only then: the coordinator is torch-free otherwise
-
-    return SummaryWriter(str(log_dir))
 
 
 def _counter(st: Status | None, name: str) -> float:
