@@ -127,7 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "layout; disentangle: SAC vs ASAC10 with H_A = 1, 5, 10 at a CPU budget")
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="seeds (default: 0-4 maze, 0 1 disentangle)")
     p.add_argument("--episodes", type=int, default=None,
-                   help="episodes per run, the same for every method (default: 4000 maze, 1000 disentangle)")
+                   help="episodes per run, the same for every method (default: 4000 maze, 5000 disentangle)")
     p.add_argument("--jobs", type=int, default=1, help="runs at once, each in its own processes (default 1)")
     p.add_argument("--out", default=None, help="the set's directory (default: runs/reproduce-TABLE)")
     p.add_argument("--train", action="store_true", help="run each with arl train (one process), not arl run")
@@ -154,11 +154,12 @@ def main(argv: list[str] | None = None) -> int:
         print("interrupted", file=sys.stderr)
         return 130
     except Exception as exc:  # a clean message for the errors users make; tracebacks for our own bugs
+        from common.arl.reproduce import UsageError
         from common.config import ConfigError
         from common.credentials import CredentialsError
         from common.zenoh_session import ZenohSetupError
 
-        if isinstance(exc, (ConfigError, FileNotFoundError, CredentialsError)):
+        if isinstance(exc, (ConfigError, FileNotFoundError, CredentialsError, UsageError)):
             print(f"arl: {exc}", file=sys.stderr)
             return 2
         if isinstance(exc, ZenohSetupError):  # e.g. no router at the endpoint

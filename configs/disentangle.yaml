@@ -2,6 +2,7 @@
 # a learning adversary acts 1 step from one of the 4 training starts, K_A = K_P = 10, 5 SAC updates per
 # env step, [64, 64] networks, lr 3e-4, 10,000 episodes in all (N = 500).
 # That is ~5 M gradient steps per role: days on a CPU. Try `--set arl.iterations=5` first.
+# `arl reproduce disentangle` runs it (and SAC, H_A = 5, 10) at a CPU budget: 5,000 episodes, 1 update per step.
 seed: 0
 env:
   id: arl/Disentangle-v0

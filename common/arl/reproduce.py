@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from common.config import ConfigError, to_dict
+from common.config import to_dict
 
 PAPER_ADVERSARY = ("arl.adversary_action_repeat=1", "arl.adversary_epsilon=0.0")
 """The extensions of ``configs/maze.yaml`` turned off: the paper's adversary (docs/algorithm.md)."""
@@ -53,15 +53,22 @@ MAZE_EPISODES = 4_000
 PAPER_MAZE = {"SAC": 0.27, "RA": 0.28, "ASAC10": 0.56}
 """The paper's Table III success rates (after 10,000 episodes, its own maze), as docs/results.md quotes them."""
 
-DISENTANGLE_BUDGET = {"episodes": 1_000, "updates_per_step": 1.0}
-"""The disentangling table's CPU budget per run (the paper: 10,000 episodes x 5 updates per env step).
+DISENTANGLE_BUDGET = {"episodes": 5_000, "updates_per_step": 1.0}
+"""The disentangling table's CPU budget per run; the paper's: 10,000 episodes x 5 updates per env step.
 
-Chosen so that one ``arl reproduce disentangle`` (4 methods x 2 seeds, one run at a time) takes about
-2 hours on the 2-core machine of docs/results.md; the per-episode cost it rests on is measured there."""
+Measured (2026-12-15, the 2-core machine, a test suite beside it): ASAC10 with H_A = 1, 4,000 episodes,
+1 update per step, through ``arl run``: 270 s (0.07 s an episode: at this budget the arm collides within
+4-15 steps of most starts, so episodes are short). 8 runs (4 methods x 2 seeds) of 5,000 episodes are then
+about 45 minutes plus the trials, which leaves the 2 hours room for episodes that grow as the protagonist
+learns to move without colliding. Each run's resolved ``config.yaml`` holds the budget."""
 
 DISENTANGLE_SEEDS = (0, 1)
 TRIALS = 25
 """Trials per start after training (disentangle), as the paper's test table."""
+
+
+class UsageError(ValueError):
+    """A bad argument of ``arl reproduce`` (``arl`` prints it in one line)."""
 
 
 @dataclass(frozen=True)
@@ -84,7 +91,7 @@ class Method:
         if ka + kp > episodes:
             ka, kp = (episodes // 2, episodes - episodes // 2) if ka else (0, episodes)
         if kp < 1:
-            raise ConfigError([f"--episodes: {episodes} is too few for {self.name}"])
+            raise UsageError(f"--episodes: {episodes} is too few for {self.name}")
         iterations = max(1, episodes // (ka + kp))
         every = max(1, iterations // max(1, evaluations))
         sets = [*self.overrides, f"arl.adversary_episodes={ka}", f"arl.protagonist_episodes={kp}",
@@ -260,17 +267,17 @@ def reproduce(table: str, out: str | Path, seeds: list[int] | None = None, episo
     from common.arl.report import set_report
 
     if table not in TABLES:
-        raise ConfigError([f"TABLE: {table!r} is not one of {', '.join(TABLES)}"])
+        raise UsageError(f"TABLE: {table!r} is not one of {', '.join(TABLES)}")
     names = [m.name for m in TABLES[table]]
     unknown = [m for m in methods or () if m not in names]
     if unknown:
-        raise ConfigError([f"--methods: {', '.join(unknown)} not in the {table} table ({', '.join(names)})"])
+        raise UsageError(f"--methods: {', '.join(unknown)} not in the {table} table ({', '.join(names)})")
     if table == "maze":
         bad = [x for x in layouts or () if x not in MAZE_LAYOUTS]
         if bad:
-            raise ConfigError([f"--layout: {', '.join(bad)} not one of {', '.join(MAZE_LAYOUTS)}"])
+            raise UsageError(f"--layout: {', '.join(bad)} not one of {', '.join(MAZE_LAYOUTS)}")
     elif layouts:
-        raise ConfigError(["--layout: only the maze table has layouts"])
+        raise UsageError("--layout: only the maze table has layouts")
     spec = SetSpec(table=table,
                    seeds=list(seeds if seeds is not None else (range(5) if table == "maze" else DISENTANGLE_SEEDS)),
                    episodes=int(episodes or (MAZE_EPISODES if table == "maze" else DISENTANGLE_BUDGET["episodes"])),
@@ -278,11 +285,11 @@ def reproduce(table: str, out: str | Path, seeds: list[int] | None = None, episo
                    layouts=list(layouts or MAZE_LAYOUTS) if table == "maze" else [None],
                    train=train, extra=list(extra or ()))
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "reproduce.json").write_text(json.dumps(spec.__dict__, indent=1))
     runs = spec.runs(out)
     for run in runs:
         wanted_config(run)  # every config checked before anything starts
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "reproduce.json").write_text(json.dumps(spec.__dict__, indent=1))
     todo = [r for r in runs if not finished(r)]
     progress = SetProgress(len(runs), len(runs) - len(todo), quiet)
     failures: list[str] = []
