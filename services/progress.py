@@ -9,6 +9,7 @@ the table (the learner extra; the launcher runs where the learners' dependencies
 
 from __future__ import annotations
 
+import io
 import sys
 import time
 from pathlib import Path
@@ -90,20 +91,10 @@ def summary_table(summary: dict[str, Any], run_dir: Path, wall_s: float, codes: 
             ("processes", "all exited 0" if not failed else f"exit codes {failed}")]
     for key, value in rows:
         table.add_row(key, value)
-    console = Console(width=120, force_terminal=False, no_color=True, record=True, file=_Null())
+    console = Console(width=120, force_terminal=False, no_color=True, record=True, file=io.StringIO())
     console.print(table)
     return "\n".join(line.rstrip() for line in console.export_text().rstrip().splitlines())
 
 
 def _num(value: Any, fmt: str = ".3f") -> str:
     return format(value, fmt) if isinstance(value, (int, float)) else "-"
-
-
-class _Null:
-    """A file that discards what is written (the table is exported as text)."""
-
-    def write(self, text: str) -> int:
-        return len(text)
-
-    def flush(self) -> None:
-        pass

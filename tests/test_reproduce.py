@@ -78,7 +78,8 @@ def test_a_set_is_run_reported_and_resumed(tmp_path: Path) -> None:
     # each run got its layout and K_A = K_P = 10
     cfg = yaml.safe_load((dirs["rooms", "ASAC10", 1] / "config.yaml").read_text())
     assert cfg["env"]["kwargs"]["layout"] == "rooms" and cfg["seed"] == 1
-    assert (cfg["arl"]["adversary_episodes"], cfg["arl"]["protagonist_episodes"], cfg["arl"]["iterations"]) == (10, 10, 1)
+    arl = cfg["arl"]
+    assert (arl["adversary_episodes"], arl["protagonist_episodes"], arl["iterations"]) == (10, 10, 1)
 
     stamps = {k: (d / "results.json").stat().st_mtime_ns for k, d in dirs.items()}
     again = reproduce(*args)
@@ -114,7 +115,8 @@ def test_bad_arguments_are_one_line_errors(tmp_path: Path) -> None:
                          (["disentangle", "--layout", "rooms"], "--layout")):
         proc = subprocess.run([sys.executable, "-m", "common.cli", "reproduce", *args, "--out", str(tmp_path / "x")],
                               cwd=ROOT, env=_env(), capture_output=True, text=True, timeout=120)
-        assert proc.returncode == 2 and needle in proc.stderr and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+        assert proc.returncode == 2 and needle in proc.stderr, proc.stderr
+        assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
 def test_the_maze_table_has_the_papers_methods_with_equal_budgets() -> None:

@@ -293,18 +293,24 @@ def reproduce(table: str, out: str | Path, seeds: list[int] | None = None, episo
     todo = [r for r in runs if not finished(r)]
     progress = SetProgress(len(runs), len(runs) - len(todo), quiet)
     failures: list[str] = []
-    with progress, ThreadPoolExecutor(max(1, jobs)) as pool:
-        futures = {}
-        for run in todo:
-            futures[pool.submit(_tracked, progress, run)] = run
-        for future in as_completed(futures):
-            run = futures[future]
-            try:
-                wall = future.result()
-                progress.done(f"{run.label}: {_result_line(run)} in {wall:.0f} s")
-            except RuntimeError as exc:
-                failures.append(str(exc))
-                progress.done(f"{run.label}: FAILED")
+    pool = ThreadPoolExecutor(max(1, jobs))
+    try:
+        with progress:
+            futures = {pool.submit(_tracked, progress, run): run for run in todo}
+            for future in as_completed(futures):
+                run = futures[future]
+                try:
+                    wall = future.result()
+                    progress.done(f"{run.label}: {_result_line(run)} in {wall:.0f} s")
+                except RuntimeError as exc:
+                    failures.append(str(exc))
+                    progress.done(f"{run.label}: FAILED")
+    except KeyboardInterrupt:
+        # Ctrl-C reached the runs too (one process group): they stop cleanly; start none of the others.
+        # The same command later reruns the unfinished ones.
+        pool.shutdown(wait=True, cancel_futures=True)
+        raise
+    pool.shutdown(wait=True)
     report = set_report(out)
     say = (lambda text: None) if quiet else print
     say(f"arl reproduce {table}: {len(runs) - len(failures)}/{len(runs)} runs finished "
