@@ -108,3 +108,12 @@ def test_arl_run_ends_with_the_table_and_prints_plain_progress_when_not_a_termin
     assert "\r" not in proc.stdout and "━" not in proc.stdout  # no bar drawn into a pipe
     assert re.search(rf"final success rate\s*│\s*{summary['final_success_rate']:.3f}", proc.stdout)
     assert "16 in 2 iterations" in proc.stdout and "{'" not in proc.stdout.split("arl run: done.")[1]
+
+
+@pytest.mark.slow
+def test_arl_reproduce_draws_a_bar_over_the_set_on_a_terminal(tmp_path: Path) -> None:
+    text = _in_pty([sys.executable, "-m", "common.cli", "reproduce", "maze", "--train", "--episodes", "20",
+                    "--seeds", "0", "1", "--layout", "corridor", "--methods", "SAC", "--out", str(tmp_path),
+                    "--set", "protagonist.learning_starts=1000000"], timeout=600)
+    assert "reproduce" in text and "ETA" in text and "2/2" in text, text
+    assert "corridor SAC seed 0: success" in text and "corridor SAC seed 1: success" in text
