@@ -41,6 +41,9 @@ import yaml
 
 from common.config import to_dict
 
+ROOT = Path(__file__).resolve().parents[2]
+"""The repository: the tables' configs are its ``configs/`` (so ``arl reproduce`` runs from any directory)."""
+
 PAPER_ADVERSARY = ("arl.adversary_action_repeat=1", "arl.adversary_epsilon=0.0")
 """The extensions of ``configs/maze.yaml`` turned off: the paper's adversary (docs/algorithm.md)."""
 
@@ -188,7 +191,7 @@ def wanted_config(run: Planned) -> dict[str, Any]:
     from common.service_config import load_service_config
 
     return _config_without_service(yaml.safe_load(yaml.safe_dump(to_dict(
-        load_service_config(run.method.config, run.overrides)), sort_keys=False)))
+        load_service_config(ROOT / run.method.config, run.overrides)), sort_keys=False)))
 
 
 def finished(run: Planned) -> bool:
@@ -207,10 +210,12 @@ def execute(run: Planned) -> float:
         shutil.rmtree(run.directory)  # a run not finished, or of another config: from scratch
     run.directory.mkdir(parents=True)
     if run.train:
-        cmd = [sys.executable, "-m", "common.cli", "train", run.method.config, "--out", str(run.directory), "--quiet"]
+        cmd = [sys.executable, "-m", "common.cli", "train", str(ROOT / run.method.config), "--out", str(run.directory),
+               "--quiet"]
         sets = run.overrides
     else:
-        cmd = [sys.executable, "-m", "common.cli", "run", run.method.config, "--out", str(run.directory), "--quiet"]
+        cmd = [sys.executable, "-m", "common.cli", "run", str(ROOT / run.method.config), "--out", str(run.directory),
+               "--quiet"]
         sets = [*run.overrides, f"service.run_id={run.run_id}", "service.router_port=0"]
     for item in sets:
         cmd += ["--set", item]
