@@ -51,15 +51,16 @@ def test_a_full_buffer_counts_what_it_pushed_out_and_zero_keeps_nothing() -> Non
 def test_the_learner_watermark_is_the_contiguous_prefix_and_holes_count_what_is_missing() -> None:
     seen = SeqSeen()
     for seq in (0, 1, 2, 4, 5):
-        assert seen.first_time("a0", seq)
-    assert not seen.first_time("a0", 4)
-    seen.first_time("a1", 1)
+        assert seen.first_time("a0", seq, b"batch %d" % seq)
+    assert not seen.first_time("a0", 4, b"batch 4")  # a replay: the same bytes
+    assert seen.first_time("a0", 4, b"forged")  # another batch at a seen seq: not a replay, no new seq
+    seen.first_time("a1", 1, b"x")
     assert seen.watermarks() == {"a0": 2, "a1": -1}  # 3 (and a1's 0) never came: not durable past it
     assert seen.holes() == 2
     again = SeqSeen.from_json(seen.to_json())
-    assert again.watermarks() == {"a0": 2, "a1": -1} and not again.first_time("a0", 5)
-    again.first_time("a0", 3)
-    again.first_time("a1", 0)
+    assert again.watermarks() == {"a0": 2, "a1": -1} and not again.first_time("a0", 5, b"batch 5")
+    again.first_time("a0", 3, b"batch 3")
+    again.first_time("a1", 0, b"y")
     assert again.watermarks() == {"a0": 5, "a1": 1} and again.holes() == 0
 
 
@@ -70,9 +71,9 @@ def test_a_restarted_actor_is_a_new_stream_not_a_replay() -> None:
     assert second - first == 7 << SEQ_EPOCH_SHIFT
     seen = SeqSeen()
     for seq in (first, first + 1, first + 2):
-        assert seen.first_time("a0", seq)
+        assert seen.first_time("a0", seq, b"batch %d" % seq)
     assert seen.watermarks() == {"a0": first + 2}
-    assert seen.first_time("a0", second)  # the same id after a restart: new batches, not duplicates
+    assert seen.first_time("a0", second, b"batch %d" % second)  # the same id restarted: new batches
     assert seen.watermarks() == {"a0": second} and seen.holes() == 0
-    seen.first_time("a0", second + 2)
+    seen.first_time("a0", second + 2, b"z")
     assert seen.watermarks() == {"a0": second} and seen.holes() == 1

@@ -15,7 +15,6 @@ out by :func:`_carry_out`: log lines, ``metrics.jsonl`` (and TensorBoard), annou
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
 import queue
@@ -39,6 +38,7 @@ from common.messages import ACTOR_KINDS, DropCounter, EpisodeReport, Status, Tic
 from common.sac.numpy_policy import NumpyValue
 from common.service_config import run_shape
 from common.zenoh_session import open_session
+from services.coordinator.board import Board
 from services.coordinator.state import SERVICE, CoordinatorState, Decisions
 from services.guard import network_shapes, weights_fit
 from services.runtime import Every, ServiceArgs, env_dims, log, stop_event, write_json_atomic
@@ -76,7 +76,7 @@ def run(args: ServiceArgs) -> int:
                             {"pid": os.getpid(), "run_dir": str(run_dir)})
     lock = threading.Lock()  # the core is single-threaded: the loop and the queryables take turns
     metrics = (run_dir / "metrics.jsonl").open("a")
-    board = _tensorboard(run_dir / "tensorboard")
+    board = Board(run_dir / "tensorboard")
     announcement: dict[str, bytes] = {}  # what the phase queryable answers: the last announcement
     if (run_dir / "hardware_evaluations.json").is_file():
         core.hardware_evals = list(json.loads((run_dir / "hardware_evaluations.json").read_text()))
@@ -205,8 +205,7 @@ def run(args: ServiceArgs) -> int:
                 carry_out(core.announce(time.time()))  # the last word: done, or where it stopped
         finally:
             metrics.close()
-            if board is not None:
-                board.close()
+            board.close()
             eval_env.close()
             time.sleep(svc.linger_s)
             token.undeclare()
@@ -229,11 +228,7 @@ def _carry_out(d: Decisions, core: CoordinatorState, say: Any, metrics: Any, boa
         say(text)
     for kind, fields in d.metrics:
         metrics.write(json.dumps({"kind": kind, "time": time.time(), **fields}) + "\n")
-        if board is not None and kind in ("eval", "progress"):
-            step = core.totals["counted"]
-            for name, value in fields.items():
-                if isinstance(value, (int, float)) and not isinstance(value, bool):
-                    board.add_scalar(f"{kind}/{name}", value, step)
+        board.metric(kind, fields, core.totals["counted"], core.learner_status)
     for msg in d.announcements:
         data = encode(msg, shape.limits)
         announcement[core.keys.phase] = data
@@ -269,15 +264,6 @@ def _hardware_eval_summary(episodes: list[dict[str, Any]]) -> dict[str, Any]:
     return {"episodes": n,
             "success_rate": sum(e["success"] for e in episodes) / n if n else None,
             "mean_return": sum(e["protagonist_return"] for e in episodes) / n if n else None}
-
-
-def _tensorboard(log_dir: Any) -> Any:
-    """A TensorBoard writer when ``tensorboard`` is installed (it is not a dependency), else None."""
-    if importlib.util.find_spec("tensorboard") is None:
-        return None
-    from torch.utils.tensorboard import SummaryWriter  # only then: the coordinator is torch-free otherwise
-
-    return SummaryWriter(str(log_dir))
 
 
 __all__ = ["DONE", "SERVICE", "run"]

@@ -663,6 +663,7 @@ class CoordinatorState:
         if active.complete:
             ev = active.summary()
             ev["time"] = now
+            ev["episode"] = self.totals["counted"]  # exact: nobody trains while a round runs
             ev["instruments"] = self._instruments()
             self.evaluations.append(ev)
             self._out.evaluation = ev
