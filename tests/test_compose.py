@@ -525,3 +525,74 @@ def test_compose_with_tls_through_the_zenoh_config_file_pass_through(
     logs = _run([*COMPOSE, "-p", project.name, *files, "logs", "--no-color", "router"], timeout=60,
                 env=project.env).stdout
     assert "router listening on tls/0.0.0.0:7447" in logs, logs
+
+
+CHAOS = ["arl.iterations=40", "arl.adversary_episodes=12", "arl.protagonist_episodes=12",
+         "service.max_lag_steps=48", "service.checkpoint_every_updates=60"]
+
+
+@pytest.mark.parametrize("project", [(SMOKE, CHAOS, 2)], indirect=True)
+def test_chaos_kills_of_every_service_and_an_actor_partition_leave_the_run_complete_with_exact_counts(
+        images: dict[str, float], project: Project, tmp_path: Path) -> None:
+    """During one compose run: a crash (SIGKILL) of an actor, each learner, the coordinator and the router, and
+    an actor cut off its network for 5 s, in a random order (seeded) at random moments, each only while
+    the run is under way. compose's `restart: on-failure` restarts what was killed; the run completes, its
+    counts exact, every restart counted by Docker and visible in the run's metrics."""
+    import random
+
+    rng = random.Random(int(os.environ.get("ARL_CHAOS_SEED", "5")))
+    t0 = time.monotonic()
+    project.compose("up", "-d", "--no-build", "--scale", f"actor={project.actors}", timeout=120)
+    deadline = time.monotonic() + RUN_TIMEOUT_S
+
+    def running(service: str) -> list[dict[str, Any]]:
+        return [c for c in project.containers() if c["Config"]["Labels"]["com.docker.compose.service"] == service
+                and c["State"]["Status"] == "running"]
+
+    def coordinator_log() -> str:
+        return _run(["docker", "logs", running("coordinator")[0]["Id"]], timeout=30, check=False).stdout \
+            if running("coordinator") else ""
+
+    while "phase -> iteration 1" not in coordinator_log():  # under way: the first iteration is counted
+        assert time.monotonic() < deadline, f"the run never got going\n{project.logs()}"
+        time.sleep(0.5)
+    network = f"{project.name}_default"
+    faults = ["actor", "learner_protagonist", "learner_adversary", "coordinator", "router", "partition"]
+    rng.shuffle(faults)
+    done: list[tuple[str, str]] = []
+    for fault in faults:
+        time.sleep(rng.uniform(1.0, 4.0))
+        if "done" in coordinator_log():
+            break  # the run is over: what is left of the plan would not be a fault mid-run
+        target = running("actor" if fault == "partition" else fault)
+        assert target, f"no running {fault} to fault\n{project.logs()}"
+        name = target[0]["Name"].lstrip("/")
+        if fault == "partition":
+            _run(["docker", "network", "disconnect", network, name], timeout=60)
+            time.sleep(5.0)
+            _run(["docker", "network", "connect", network, name], timeout=60)
+        else:
+            # A crash, as Docker sees one: every process of the container's user SIGKILLed from inside, so
+            # the container exits non-zero (`docker kill` would count as a manual stop, never restarted).
+            _run(["docker", "exec", name, "sh", "-c", "kill -9 -1"], timeout=60, check=False)
+            while not any(c["Id"] == target[0]["Id"] and c["RestartCount"] > target[0]["RestartCount"]
+                          for c in running(fault)):  # compose brings it back (restart: on-failure)
+                assert time.monotonic() < deadline, f"{fault} was not restarted\n{project.logs()}"
+                time.sleep(0.2)
+        done.append((fault, name))
+    assert len(done) >= 4, f"the run ended before most faults could happen: {done}"
+    containers = project.wait_all_exited(max(10.0, deadline - time.monotonic()))
+    took = time.monotonic() - t0
+    run_dir = project.results(tmp_path)
+    check_run_dir(run_dir, expected_counts(project.resolved()))
+    by_name = {c["Name"].lstrip("/"): c for c in containers}
+    for fault, name in done:
+        state = by_name[name]
+        assert state["State"]["ExitCode"] == 0, (name, state["State"])  # it finished the run after its restart
+        if fault != "partition":
+            assert state["RestartCount"] >= 1, (name, state["RestartCount"])
+    events = [(m["event"], m["service"]) for m in metrics(run_dir) if m["kind"] == "membership"]
+    for fault, _ in done:
+        if fault in ("learner_protagonist", "learner_adversary"):
+            assert events.count(("join", fault)) >= 2, (fault, events)  # its restart is in the metrics
+    print(f"chaos run: {took:.1f} s, faults in order {[f for f, _ in done]}")
