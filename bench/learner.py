@@ -1,14 +1,20 @@
 """Learner throughput: SAC gradient steps per second, ours (common.sac) against stable-baselines3's SAC.
 
 Both learners train on the *same* fixed replay of random Pendulum-v1 transitions (10,000 of them), with
-the same networks ([64, 64] ReLU actor and twin critics), batch 256, one gradient step per call, the
-temperature tuned automatically and the target critics polyak-updated every step. Each is timed over its
-update loop only (sampling from its own replay buffer included), in the same process, in alternating
-rounds (the order flips every round) so that load from other processes hits both alike. Ours also
-trains the state-value net ``V_P`` in the same step, which SB3 has no counterpart for.
+the same networks ([64, 64] ReLU actor and twin critics), batch 256, the temperature tuned automatically
+and the target critics polyak-updated every step. Each is timed over its update loop only (sampling from
+its own replay buffer included), in the same process, in alternating rounds (the order flips every
+round) so that load from other processes hits both alike. Ours also trains the state-value net ``V_P``
+in the same step, which SB3 has no counterpart for.
 
-The figure per learner is the median over rounds; the ratio is the median of the per-round ratios.
-The LAST line printed is ``learner_vs_sb3: X`` (ours / SB3, at the first thread count given).
+Two settings, as a learner service runs them: 1 gradient step a call (``updates_per_step: 1``) and 5
+(the paper's disentangling setting): SB3 through ``train(gradient_steps=5)``, ours through
+``update(buffer.sample(5 * 256), n_updates=5)``. sbx (SB3 on JAX) joins when it is importable (the
+optional ``bench`` extra); so does our autograd reference path with ``--plain``.
+
+The figure per learner is the median over rounds; a ratio is the median of the per-round ratios. The
+LAST two lines are ``learner_vs_sb3: X`` (1 step a call) and ``learner_vs_sb3_utd5: X`` (5 a call), at
+the first thread count given.
 
     .venv/bin/python bench/learner.py                 # 7 rounds x 1000 steps, 1 torch thread
     .venv/bin/python bench/learner.py --quick         # 3 rounds x 300 steps: under a minute
@@ -18,6 +24,8 @@ The LAST line printed is ``learner_vs_sb3: X`` (ours / SB3, at the first thread 
 from __future__ import annotations
 
 import argparse
+import importlib
+import importlib.util
 import statistics
 import sys
 import time
@@ -55,29 +63,29 @@ def random_replay(seed: int) -> dict[str, np.ndarray]:
 
 
 class Ours:
-    """common.sac: one fused step of critics, actor, temperature and value net."""
+    """common.sac: one fused step of critics, actor, temperature and value net (or the autograd reference)."""
 
-    name = "ours"
-
-    def __init__(self, data: dict[str, np.ndarray], seed: int) -> None:
+    def __init__(self, data: dict[str, np.ndarray], seed: int, fast: bool = True, compile: bool = False) -> None:
         obs_dim, act_dim = data["obs"].shape[1], data["act"].shape[1]
+        self.name = "ours" + ("" if fast else "_plain") + ("_compiled" if compile else "")
         self.buffer = ReplayBuffer(obs_dim, act_dim, N_TRANSITIONS, seed)
         self.buffer.add_batch(data["obs"], data["act"], data["rew"], data["next"], data["term"], data["trunc"])
-        self.agent = SACAgent(obs_dim, act_dim, SACConfig(hidden=HIDDEN, batch_size=BATCH), seed)
+        cfg = SACConfig(hidden=HIDDEN, batch_size=BATCH, fast=fast, compile=compile)
+        self.agent = SACAgent(obs_dim, act_dim, cfg, seed)
 
-    def run(self, steps: int) -> None:
-        for _ in range(steps):
-            self.agent.update(self.buffer.sample(BATCH))
+    def run(self, steps: int, per_call: int) -> None:
+        for _ in range(steps // per_call):
+            self.agent.update(self.buffer.sample(BATCH * per_call), n_updates=per_call)
 
 
 class SB3:
     """stable_baselines3.SAC.train(): the library's own gradient-step loop."""
 
     name = "sb3"
+    library = "stable_baselines3"
 
     def __init__(self, data: dict[str, np.ndarray], seed: int) -> None:
-        from stable_baselines3 import SAC
-
+        SAC = importlib.import_module(self.library).SAC
         env = gym.make("Pendulum-v1")
         self.model = SAC(
             "MlpPolicy",
@@ -88,8 +96,8 @@ class SB3:
             learning_starts=0,
             train_freq=1,
             gradient_steps=1,
-            device="cpu",
             seed=seed,
+            **self.extra_kwargs(),
         )
         rb = self.model.replay_buffer
         assert rb is not None
@@ -104,46 +112,78 @@ class SB3:
             )
         self.model._setup_learn(total_timesteps=1)  # creates the logger train() writes to
 
-    def run(self, steps: int) -> None:
-        self.model.train(gradient_steps=steps, batch_size=BATCH)
+    def extra_kwargs(self) -> dict[str, object]:
+        return {"device": "cpu"}
+
+    def run(self, steps: int, per_call: int) -> None:
+        for _ in range(steps // per_call):
+            self.model.train(gradient_steps=per_call, batch_size=BATCH)
 
 
-def measure(threads: int, rounds: int, steps: int, data: dict[str, np.ndarray]) -> tuple[float, float, float]:
-    """Median updates/s of ours and SB3, and the median per-round ratio, at ``threads`` torch threads."""
+class SBX(SB3):
+    """sbx.SAC.train(): SB3's SAC on JAX, its gradient steps in one jit-compiled loop (optional)."""
+
+    name = "sbx"
+    library = "sbx"
+
+    def extra_kwargs(self) -> dict[str, object]:
+        return {}
+
+
+def measure(
+    threads: int, rounds: int, steps: int, per_call: int, data: dict[str, np.ndarray], extra: list[str]
+) -> dict[str, tuple[float, float]]:
+    """Median updates/s of each learner and its median per-round ratio to SB3, at ``threads`` torch threads."""
     torch.set_num_threads(threads)
-    learners = [Ours(data, seed=0), SB3(data, seed=0)]
-    for learner in learners:  # warm-up: allocator, lazy init, first-call costs
-        learner.run(max(20, steps // 10))
-    rates: dict[str, list[float]] = {"ours": [], "sb3": []}
+    learners: list[Ours | SB3] = [Ours(data, seed=0), SB3(data, seed=0)]
+    if "plain" in extra:
+        learners.append(Ours(data, seed=0, fast=False))
+    if "compile" in extra:
+        learners.append(Ours(data, seed=0, compile=True))
+    if "sbx" in extra:
+        learners.append(SBX(data, seed=0))
+    for learner in learners:  # warm-up: allocator, lazy init, compilation, first-call costs
+        learner.run(max(20, steps // 10) // per_call * per_call, per_call)
+    rates: dict[str, list[float]] = {learner.name: [] for learner in learners}
     for r in range(rounds):
         for learner in learners if r % 2 == 0 else learners[::-1]:
             start = time.perf_counter()
-            learner.run(steps)
+            learner.run(steps, per_call)
             rates[learner.name].append(steps / (time.perf_counter() - start))
-        print(f"  threads={threads} round {r}: ours {rates['ours'][-1]:7.1f}/s  sb3 {rates['sb3'][-1]:7.1f}/s")
-    ratios = [o / s for o, s in zip(rates["ours"], rates["sb3"], strict=True)]
-    return statistics.median(rates["ours"]), statistics.median(rates["sb3"]), statistics.median(ratios)
+        line = "  ".join(f"{name} {values[-1]:7.1f}/s" for name, values in rates.items())
+        print(f"  threads={threads} steps/call={per_call} round {r}: {line}", flush=True)
+    return {
+        name: (statistics.median(values), statistics.median(v / s for v, s in zip(values, rates["sb3"], strict=True)))
+        for name, values in rates.items()
+    }
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0] if __doc__ else None)
     parser.add_argument("--quick", action="store_true", help="3 rounds x 300 steps (under a minute)")
     parser.add_argument("--rounds", type=int, default=None, help="alternating rounds per learner")
-    parser.add_argument("--steps", type=int, default=None, help="gradient steps per round")
+    parser.add_argument("--steps", type=int, default=None, help="gradient steps per round (a multiple of 5)")
     parser.add_argument("--threads", default="1", help="comma-separated torch thread counts (default 1)")
+    parser.add_argument("--plain", action="store_true", help="also our autograd reference path (sac.fast: false)")
+    parser.add_argument("--compile", action="store_true", help="also our fast path compiled (sac.compile: true)")
     args = parser.parse_args(argv)
     rounds = args.rounds or (3 if args.quick else 7)
     steps = args.steps or (300 if args.quick else 1000)
     threads = [int(t) for t in args.threads.split(",")]
+    extra = [name for name in ("plain", "compile") if getattr(args, name)]
+    if importlib.util.find_spec("sbx") is not None:
+        extra.append("sbx")
+    else:
+        print("sbx is not importable (optional `bench` extra): not measured")
 
     print(f"torch {torch.__version__}, batch {BATCH}, hidden {HIDDEN}, {rounds} rounds x {steps} steps")
     data = random_replay(seed=0)
-    results = {}
-    for t in threads:
-        results[t] = measure(t, rounds, steps, data)
-    for t, (ours, sb3, ratio) in results.items():
-        print(f"threads={t}: ours {ours:.1f} updates/s, sb3 {sb3:.1f} updates/s, ratio {ratio:.2f}")
-    print(f"learner_vs_sb3: {results[threads[0]][2]:.2f}")
+    results = {(t, k): measure(t, rounds, steps, k, data, extra) for t in threads for k in (1, 5)}
+    for (t, k), result in results.items():
+        line = ", ".join(f"{name} {rate:.1f}/s ({ratio:.2f}x)" for name, (rate, ratio) in result.items())
+        print(f"threads={t} steps/call={k}: {line}")
+    print(f"learner_vs_sb3: {results[threads[0], 1]['ours'][1]:.2f}")
+    print(f"learner_vs_sb3_utd5: {results[threads[0], 5]['ours'][1]:.2f}")
 
 
 if __name__ == "__main__":

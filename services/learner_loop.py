@@ -255,15 +255,14 @@ def run(args: ServiceArgs, role: str) -> int:
                 except ValueError:
                     drops.add("bad_value_net")
                     value_net_version = latest["value_version"]
-            n_updates = 0
             can_update = role == "protagonist" or value_net is not None
-            while owed >= 1.0 and can_update and n_updates < UPDATES_PER_TURN:
-                sampled = buffer.sample(sac.batch_size)
+            n_updates = min(int(owed), UPDATES_PER_TURN) if can_update else 0
+            if n_updates:  # one call: the batches of all these updates sampled (and relabelled) at once
+                sampled = buffer.sample(n_updates * sac.batch_size)
                 if value_net is not None:
                     sampled = relabel_adversary(sampled, value_net)
-                agent_losses = agent.update(sampled)
-                owed -= 1.0
-                n_updates += 1
+                agent_losses = agent.update(sampled, n_updates=n_updates)
+                owed -= n_updates
             counters["updates"] += n_updates
             since_publish += n_updates
             since_checkpoint += n_updates

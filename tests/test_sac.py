@@ -11,7 +11,7 @@ import torch
 from common.config import ConfigError, parse
 from common.sac import losses
 from common.sac.agent import METRIC_NAMES, SACAgent
-from common.sac.config import SACConfig
+from common.sac.config import SACConfig, derive_seed
 from common.sac.networks import Actor, TwinQ, value_net_from_arrays
 from common.sac.optim import HAS_FUSED_KERNEL, Adam
 from common.sac.replay import Batch, ReplayBuffer
@@ -276,6 +276,90 @@ def test_hand_written_gradients_equal_autograd(obs_dim: int, act_dim: int, hidde
         agent.optimizer.step(grads)  # move on, so later steps test other weights and Adam state
 
 
+def _state(agent: SACAgent) -> dict[str, torch.Tensor]:
+    """Every tensor an update changes: parameters, target critics, Adam's moments and step counts."""
+    out = {name: p.detach().clone() for name, p in agent._named.items()}
+    out |= {f"qf_target/{k}": v.clone() for k, v in agent.qf_target.state_dict().items()}
+    out |= {f"optim/{k}": torch.from_numpy(v) for k, v in agent.optimizer.state_arrays(agent._optim_names).items()}
+    return out
+
+
+@pytest.mark.parametrize(
+    ("obs_dim", "act_dim", "hidden", "autotune", "n_updates"),
+    [(3, 1, [64, 64], True, 1), (3, 2, [16, 16], True, 3), (2, 4, [16, 8, 4], False, 2)],
+)
+def test_fast_update_equals_the_autograd_reference_update(
+    obs_dim: int, act_dim: int, hidden: list[int], autotune: bool, n_updates: int
+) -> None:
+    """sac.fast (hand-written gradients, flat Adam, one polyak op) against sac.fast: false (autograd,
+    Adam and polyak per parameter), update by update: every parameter, the temperature, the target
+    critics and Adam's state agree, as do the metrics; both draw the same noise."""
+    n = 48
+    agents = {
+        fast: SACAgent(obs_dim, act_dim, SACConfig(hidden=hidden, autotune_alpha=autotune, fast=fast, lr=1e-3), seed=4)
+        for fast in (True, False)
+    }
+    for agent in agents.values():  # some log-std samples on each clip of [LOG_STD_MIN, LOG_STD_MAX]
+        with torch.no_grad():
+            agent.actor.biases[-1][act_dim:] = torch.linspace(-25.0, 5.0, act_dim) if act_dim > 1 else 3.0
+    for call in range(4):
+        batch = random_batch(n * n_updates, seed=10 + call, obs_dim=obs_dim, act_dim=act_dim)
+        metrics = {fast: agent.update(batch, n_updates=n_updates) for fast, agent in agents.items()}
+        for key in METRIC_NAMES:
+            assert metrics[True][key] == pytest.approx(metrics[False][key], rel=1e-5, abs=1e-6), key
+        fast, plain = _state(agents[True]), _state(agents[False])
+        assert fast.keys() == plain.keys()
+        for key in fast:
+            assert torch.allclose(fast[key], plain[key], rtol=1e-5, atol=1e-6), (
+                f"update {call}, {key}: max diff {(fast[key] - plain[key]).abs().max():.3g}")
+    assert agents[True].num_updates == agents[False].num_updates == 4 * n_updates
+    moved = SACAgent(obs_dim, act_dim, SACConfig(hidden=hidden, autotune_alpha=autotune), seed=4)
+    assert (agents[True].log_alpha != moved.log_alpha).item() == autotune  # the temperature was learnt
+
+
+def test_n_updates_in_one_call_equal_the_same_updates_one_by_one() -> None:
+    """update(batch of k * n rows, n_updates=k) is k updates on consecutive row blocks, with the noise of
+    one draw of k blocks: the same as k single updates fed those blocks and that noise."""
+    cfg = SACConfig(hidden=[16, 16])
+    together, one_by_one = SACAgent(OBS, ACT, cfg, seed=1), SACAgent(OBS, ACT, cfg, seed=1)
+    batch = random_batch(3 * 32, seed=5)
+    noise = torch.randn(3, 64, ACT, generator=torch.Generator().manual_seed(derive_seed(1, "noise")))
+    metrics = together.update(batch, n_updates=3)
+    for i in range(3):
+        last = one_by_one._fast_step(Batch(*(x[32 * i : 32 * (i + 1)] for x in batch)), noise[i])
+    assert metrics == dict(zip(METRIC_NAMES, last.tolist(), strict=True))
+    for key, value in _state(together).items():
+        assert torch.equal(value, _state(one_by_one)[key]), key
+    with pytest.raises(ValueError, match="does not split"):
+        together.update(random_batch(50), n_updates=3)
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_update_creates_no_tensor_on_the_default_device(fast: bool) -> None:
+    """Device-agnostic update code: every tensor it makes is on the agent's device (or follows its inputs).
+
+    No GPU here, so the check runs the other way round: under ``torch.device("meta")`` as the default
+    device, a tensor created without ``device=`` lands on ``meta`` and mixing it with the agent's CPU
+    tensors raises. The update must run and give bit for bit what it gives without that default."""
+    cfg = SACConfig(hidden=[16, 16], fast=fast)
+    inside, outside = SACAgent(OBS, ACT, cfg, seed=2), SACAgent(OBS, ACT, cfg, seed=2)
+    batch = random_batch(64)
+    with torch.device("meta"):
+        got = inside.update(batch, n_updates=2)
+    assert got == outside.update(batch, n_updates=2)
+    assert all(torch.equal(v, _state(outside)[k]) for k, v in _state(inside).items())
+
+
+def test_agent_parameters_are_views_of_the_flat_buffers() -> None:
+    agent = SACAgent(OBS, ACT, SACConfig(hidden=[16]), seed=0)
+    with torch.no_grad():
+        agent.flat_params.zero_()
+        agent.flat_target.fill_(2.0)
+    assert all(torch.all(p == 0) for p in agent.optimizer.params) and agent.log_alpha.item() == 0.0
+    assert all(torch.all(p == 2.0) for p in agent.qf_target.parameters())
+    assert agent.optimizer.flat_param is agent.flat_params
+
+
 def test_update_returns_metrics_and_moves_parameters() -> None:
     agent = SACAgent(OBS, ACT, SACConfig(hidden=[16, 16]), seed=0)
     before = agent.export_policy()
@@ -417,6 +501,26 @@ def test_adam_matches_torch_optim(fused: bool) -> None:
         ref_opt.step()
     for p, q in zip(ours, ref, strict=True):
         assert torch.allclose(p, q, atol=1e-7, rtol=0)
+
+
+def test_flat_adam_step_matches_torch_optim() -> None:
+    """Adam.step_flat (the fast path's optimiser step, on one flat buffer) against torch.optim.Adam."""
+    g = torch.Generator().manual_seed(0)
+    flat = torch.randn(17, generator=g)
+    ours = [flat[:12].view(4, 3), flat[12:].view(5)]
+    ref = [p.detach().clone().requires_grad_() for p in ours]
+    opt = Adam(ours, lr=1e-2, flat_param=flat)
+    ref_opt = torch.optim.Adam(ref, lr=1e-2, foreach=False)
+    for _ in range(6):
+        grad = torch.randn(17, generator=g)
+        ref[0].grad, ref[1].grad = grad[:12].view(4, 3).clone(), grad[12:].clone()
+        opt.step_flat(grad)
+        ref_opt.step()
+    for p, q in zip(ours, ref, strict=True):
+        assert torch.allclose(p, q, atol=1e-7, rtol=1e-6)
+    assert opt.state_arrays(["a", "b"])["step/b"] == 6
+    with pytest.raises(ValueError, match="consecutive"):
+        Adam([flat[:5], flat[6:]], lr=1e-2, flat_param=flat)
 
 
 def test_adam_skips_parameters_without_gradient() -> None:

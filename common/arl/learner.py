@@ -36,13 +36,12 @@ class RoleLearner:
         if not learn or len(self.buffer) < self.cfg.learning_starts:
             return 0
         self.owed += self.cfg.updates_per_step
-        done = 0
-        while self.owed >= 1.0:
-            self.owed -= 1.0
-            batch = self.buffer.sample(self.cfg.batch_size)
+        done = int(self.owed)
+        if done:  # one call: the batches of all owed updates sampled (and relabelled) at once
+            self.owed -= done
+            batch = self.buffer.sample(done * self.cfg.batch_size)
             if self.relabel is not None:
                 batch = self.relabel(batch)
-            self.last_losses = self.agent.update(batch)
-            done += 1
+            self.last_losses = self.agent.update(batch, n_updates=done)
         self.updates += done
         return done

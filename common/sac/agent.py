@@ -21,8 +21,10 @@ agree for every parameter.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import shutil
+from collections.abc import Callable, Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -73,28 +75,75 @@ class SACAgent:
             float(np.log(cfg.init_alpha)), device=self.device, requires_grad=cfg.autotune_alpha
         )
         self._named = self._named_params()
-        self.optimizer = Adam([p for p in self._named.values() if p.requires_grad], lr=cfg.lr)
+        trainable = [p for p in self._named.values() if p.requires_grad]
+        # One flat buffer for all trained parameters (each parameter a view of it), one for the target
+        # critics: the fast path's Adam and polyak steps are then a few operations on whole buffers.
+        self.flat_params = _flatten(trainable)
+        self.flat_target = _flatten(list(self.qf_target.parameters()))
+        for module in (self.actor, self.qf, self.qf_target, self.vf):
+            module._cache_params()
+        first_qf = next(i for i, p in enumerate(trainable) if p is next(iter(self.qf.parameters())))
+        qf_offset = sum(p.numel() for p in trainable[:first_qf])
+        self._flat_qf = self.flat_params.narrow(0, qf_offset, self.flat_target.numel())  # qf's parameters
+        self.optimizer = Adam(trainable, lr=cfg.lr, flat_param=self.flat_params)
         self._optim_names = [k for k, p in self._named.items() if p.requires_grad]
         self._polyak_src = list(self.qf.parameters())
         self._polyak_dst = list(self.qf_target.parameters())
         self.generator = torch.Generator(device=self.device).manual_seed(derive_seed(seed, "noise"))
         self.num_updates = 0
+        self._flat_gradients = self.flat_gradients
+        if cfg.fast and cfg.compile:
+            self._flat_gradients = compiled(self.flat_gradients)
 
     # ----------------------------------------------------------------------------------------- learning
-    def update(self, batch: Batch) -> dict[str, float]:
-        """One gradient step on ``batch`` (whose rewards the caller may have replaced); returns metrics.
+    def update(self, batch: Batch, n_updates: int = 1) -> dict[str, float]:
+        """``n_updates`` gradient steps on ``batch`` (whose rewards the caller may have replaced); returns metrics.
 
-        Metrics (:data:`METRIC_NAMES`): the four losses, ``alpha``, the mean of both critics on the batch
-        and ``entropy`` = ``-mean(log pi(a|s))``, all from before the step.
+        Step ``i`` uses rows ``[i * m, (i + 1) * m)`` of the batch, ``m = len(batch) / n_updates``: the
+        caller samples the batches of all steps at once (``buffer.sample(n_updates * batch_size)``).
+        ``cfg.fast`` picks the path: the fused one (hand-written gradients, flat Adam and polyak steps) or
+        the autograd reference (:meth:`losses`, ``backward``, Adam and polyak per parameter); both give
+        the same updates (``tests/test_sac.py``) and draw the same noise.
+
+        Metrics (:data:`METRIC_NAMES`) are those of the last step: the four losses, ``alpha``, the mean of
+        both critics on its batch and ``entropy`` = ``-mean(log pi(a|s))``, all from before that step.
         """
+        rows = batch.obs.shape[0]
+        if n_updates < 1 or rows % n_updates:
+            raise ValueError(f"a batch of {rows} rows does not split into {n_updates} updates")
         if batch.obs.device != self.device:
             batch = Batch(*(t.to(self.device, non_blocking=True) for t in batch))
-        noise = torch.randn(2 * batch.obs.shape[0], self.act_dim, generator=self.generator, device=self.device)
-        grads, metrics = self.gradients(batch, noise)
-        self.optimizer.step(grads)
+        m = rows // n_updates
+        # all the steps' noise in one draw: rows [:m] of each sample a ~ pi(.|s), rows [m:] a' ~ pi(.|s')
+        noise = torch.randn(n_updates, 2 * m, self.act_dim, generator=self.generator, device=self.device)
+        step = self._fast_step if self.cfg.fast else self._plain_step
+        metrics = torch.empty(0)
+        for i in range(n_updates):
+            part = batch if n_updates == 1 else Batch(*(t.narrow(0, i * m, m) for t in batch))
+            metrics = step(part, noise[i])
+        self.num_updates += n_updates
+        return dict(zip(METRIC_NAMES, metrics.tolist(), strict=True))
+
+    def _fast_step(self, batch: Batch, noise: torch.Tensor) -> torch.Tensor:
+        grad, metrics = self._flat_gradients(batch, noise)
+        self.optimizer.step_flat(grad)
+        with torch.no_grad():
+            self.flat_target.lerp_(self._flat_qf, self.cfg.tau)  # polyak, all target critics in one op
+        return metrics
+
+    def _plain_step(self, batch: Batch, noise: torch.Tensor) -> torch.Tensor:
+        self.optimizer.zero_grad()
+        terms = self.losses(batch, noise)
+        torch.autograd.backward([t for t in terms[:4] if t.requires_grad])
+        self.optimizer.step()
         losses.polyak_update(self._polyak_src, self._polyak_dst, self.cfg.tau)
-        self.num_updates += 1
-        return dict(zip(METRIC_NAMES, torch.stack(metrics).tolist(), strict=True))
+        return torch.stack([t.detach() for t in terms])
+
+    @torch.no_grad()
+    def flat_gradients(self, batch: Batch, noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`gradients` as one flat gradient (``flat_params``' layout) and the metrics stacked."""
+        grads, metrics = self.gradients(batch, noise)
+        return torch.cat([g.reshape(-1) for g in grads]), torch.stack(metrics)
 
     @torch.no_grad()
     def gradients(self, batch: Batch, noise: torch.Tensor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
@@ -106,8 +155,7 @@ class SACAgent:
         """
         obs, actions, rewards, next_obs, terminated = batch[:5]
         n = obs.shape[0]
-        alpha_t = self.log_alpha.exp()
-        alpha = float(alpha_t)
+        alpha = self.log_alpha.detach().exp()  # a tensor: nothing is read back to the host
 
         # Forward. One policy pass over s and s' (rows [:n] and [n:]); only rows [:n] get gradients.
         pi_both, log_prob_both, pi_saved = self.actor.sample_saving(torch.cat([obs, next_obs]), noise)
@@ -129,9 +177,8 @@ class SACAgent:
         # (n_critics, n) entries on rows [:n]; the actor loss mean(alpha log_prob - min(qf_pi)) on rows
         # [n:], -1/n on the critic that attains the minimum.
         td_error = qf - target
-        grad_q = torch.zeros_like(q_both)
-        torch.mul(td_error, 2.0 / td_error.numel(), out=grad_q[:, :n])
-        grad_q[:, n:].scatter_(0, argmin.unsqueeze(0), -1.0 / n)
+        grad_min = torch.zeros_like(qf_pi).scatter_(0, argmin.unsqueeze(0), -1.0 / n)
+        grad_q = torch.cat([td_error * (2.0 / td_error.numel()), grad_min], dim=1)
         qf_grads, grad_z0 = self.qf.backward(q_saved, grad_q.unsqueeze(-1), weight_rows=n)
         grad_pi = self.qf.action_grad(grad_z0[:, n:], self.obs_dim)  # d actor_loss / d pi
         # The actor loss also has alpha * mean(log_prob): d/d log_prob = alpha / n.
@@ -152,7 +199,7 @@ class SACAgent:
             alpha * log_prob_mean - min_qf_pi.mean(),  # actor loss
             alpha_loss,
             value_error.square().mean(),  # value loss
-            alpha_t,
+            alpha,
             qf.mean(),
             log_prob_mean.neg(),  # entropy
         ]
@@ -293,3 +340,20 @@ class SACAgent:
     def load_checkpoint(self, path: str | Path) -> None:
         """Restore a file written by :meth:`save_checkpoint` (read with ``allow_pickle=False``)."""
         self.load_state_arrays(load_npz(path))
+
+
+def compiled(fn: Callable[[Batch, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]) -> Callable[..., Any]:
+    """``fn`` compiled with ``torch.compile`` (one graph, static shapes); needs a C++ compiler for the CPU."""
+    if not any(shutil.which(cc) for cc in ("c++", "g++", "clang++")):
+        raise ValueError("sac compile: true needs a C++ compiler (c++, g++ or clang++) on this machine")
+    return torch.compile(fn, fullgraph=True, dynamic=False)
+
+
+def _flatten(params: list[torch.Tensor]) -> torch.Tensor:
+    """A flat copy of ``params``, each parameter then made a view of its slice (values unchanged)."""
+    flat = torch.cat([p.detach().reshape(-1) for p in params])
+    offset = 0
+    for p in params:
+        p.data = flat[offset : offset + p.numel()].view(p.shape)
+        offset += p.numel()
+    return flat

@@ -66,6 +66,15 @@ class SACConfig:
     """Gradient steps per collected transition (update-to-data ratio). The paper used 5 for
     disentangling and 1 for the maze. Fractions are allowed (0.25 = one update per 4 transitions)."""
 
+    fast: bool = True
+    """The update path: True runs the fused one (hand-written gradients, one flat Adam step, one polyak
+    step), False the autograd reference (``backward`` through the losses, Adam and polyak per parameter).
+    Both compute the same update (``tests/test_sac.py``); the fused one is 2-3x faster (docs/benchmarks.md)."""
+
+    compile: bool = False
+    """With ``fast``: compile the gradient computation with ``torch.compile`` (needs a C++ compiler on the
+    learner's machine; the first update of a process then takes tens of seconds to compile)."""
+
     device: str = "cpu"
     """Torch device of the learner ("cpu", "cuda", "cuda:1"). Replay storage stays in host memory."""
 

@@ -7,6 +7,12 @@ once and calls ``torch._fused_adam_`` directly. Where that kernel is missing (ot
 it falls back to the textbook single-tensor update, which ``tests/test_sac.py`` checks against
 ``torch.optim.Adam`` as well.
 
+**Flat state.** The moments of all parameters live in two flat buffers (``exp_avg_flat``,
+``exp_avg_sq_flat``) and the step counts in one (``steps_flat``); the per-parameter tensors are views of
+them. When the parameters themselves are consecutive views of one flat buffer (``flat_param``, as
+:class:`~common.sac.agent.SACAgent` lays them out), :meth:`Adam.step_flat` does the whole step as a
+dozen operations on those buffers, whatever the number of parameters: the learner's fast path.
+
 Semantics are those of ``torch.optim.Adam`` without weight decay or amsgrad: per parameter a ``step``
 count and the moments ``exp_avg``, ``exp_avg_sq``; parameters whose ``grad`` is None are skipped.
 """
@@ -32,8 +38,10 @@ class Adam:
         betas: tuple[float, float] = (0.9, 0.999),
         eps: float = 1e-8,
         fused: bool | None = None,
+        flat_param: torch.Tensor | None = None,
     ) -> None:
-        """``fused=None`` uses the fused kernel when this torch build has it."""
+        """``fused=None`` uses the fused kernel when this torch build has it. ``flat_param``: the 1-d buffer
+        whose consecutive slices the parameters are (in order, covering it), which enables :meth:`step_flat`."""
         self.params = list(params)
         self.lr = float(lr)
         self.beta1, self.beta2 = (float(b) for b in betas)
@@ -41,10 +49,38 @@ class Adam:
         self.fused = HAS_FUSED_KERNEL if fused is None else fused
         if self.fused and not HAS_FUSED_KERNEL:
             raise RuntimeError("this torch build has no fused Adam kernel")
-        self.exp_avgs = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
-        self.exp_avg_sqs = [torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params]
-        # float32 step counters on the parameters' device, as torch.optim keeps them
-        self.steps = [torch.zeros((), dtype=torch.float32, device=p.device) for p in self.params]
+        device = self.params[0].device if self.params else torch.device("cpu")
+        sizes = [p.numel() for p in self.params]
+        self.exp_avg_flat = torch.zeros(sum(sizes), device=device)
+        self.exp_avg_sq_flat = torch.zeros(sum(sizes), device=device)
+        self.exp_avgs = _views(self.exp_avg_flat, self.params)
+        self.exp_avg_sqs = _views(self.exp_avg_sq_flat, self.params)
+        # float32 step counters on the parameters' device, as torch.optim keeps them (one per parameter)
+        self.steps_flat = torch.zeros(len(self.params), dtype=torch.float32, device=device)
+        self.steps = list(self.steps_flat.unbind())
+        if flat_param is not None and not _lays_out(flat_param, self.params):
+            raise ValueError("the parameters are not consecutive views of flat_param")
+        self.flat_param = flat_param
+
+    @torch.no_grad()
+    def step_flat(self, grad: torch.Tensor) -> None:
+        """One Adam step of every parameter with ``grad``, the flat gradient (``flat_param``'s layout).
+
+        Needs parameters laid out in one flat buffer (``flat_param`` is not None). The formulas are
+        ``torch.optim.Adam``'s (single-tensor, not capturable), with the bias corrections computed on the
+        parameters' device from the step count, so nothing is read back to the host.
+        """
+        if self.flat_param is None:
+            raise RuntimeError("step_flat needs parameters that are consecutive views of one flat buffer")
+        self.steps_flat.add_(1.0)
+        step = self.steps_flat[0]  # all counts move together here
+        step_size = torch.pow(self.beta1, step).sub_(1.0).reciprocal_().mul_(self.lr)  # -lr / (1 - b1^t)
+        bias2_sqrt = torch.pow(self.beta2, step).neg_().add_(1.0).sqrt_()
+        self.exp_avg_flat.lerp_(grad, 1.0 - self.beta1)
+        self.exp_avg_sq_flat.mul_(self.beta2).addcmul_(grad, grad, value=1.0 - self.beta2)
+        # p += step_size * m / (sqrt(v) / bias2_sqrt + eps)
+        denom = self.exp_avg_sq_flat.sqrt().div_(bias2_sqrt).add_(self.eps).div_(step_size)
+        self.flat_param.addcdiv_(self.exp_avg_flat, denom)
 
     def zero_grad(self) -> None:
         """Drop the gradients (``set_to_none``): the next backward writes fresh ones."""
@@ -66,7 +102,10 @@ class Adam:
             m, v, steps = ([xs[i] for i in idx] for xs in (self.exp_avgs, self.exp_avg_sqs, self.steps))
             grads = [p.grad for p in params if p.grad is not None]
         if self.fused:
-            torch._foreach_add_(steps, 1)
+            if len(steps) == len(self.steps):
+                self.steps_flat.add_(1.0)  # one op for all counters
+            else:
+                torch._foreach_add_(steps, 1)
             torch._fused_adam_(
                 params, grads, m, v, [], steps,
                 lr=self.lr, beta1=self.beta1, beta2=self.beta2, weight_decay=0.0, eps=self.eps,
@@ -99,3 +138,24 @@ class Adam:
         for kind, tensors in (("step", self.steps), ("exp_avg", self.exp_avgs), ("exp_avg_sq", self.exp_avg_sqs)):
             for name, t in zip(names, tensors, strict=True):
                 t.copy_(torch.as_tensor(np.asarray(arrays[f"{kind}/{name}"], dtype=np.float32)))
+
+
+def _views(flat: torch.Tensor, like: list[torch.Tensor]) -> list[torch.Tensor]:
+    """Consecutive views of ``flat`` shaped like each tensor of ``like``."""
+    out, offset = [], 0
+    for p in like:
+        out.append(flat[offset : offset + p.numel()].view(p.shape))
+        offset += p.numel()
+    return out
+
+
+def _lays_out(flat: torch.Tensor, params: list[torch.Tensor]) -> bool:
+    """Whether ``params`` are consecutive contiguous slices of the 1-d ``flat``, in order, covering it."""
+    if flat.dim() != 1 or not flat.is_contiguous():
+        return False
+    storage, offset = flat.untyped_storage().data_ptr(), flat.storage_offset()
+    for p in params:
+        if p.untyped_storage().data_ptr() != storage or not p.is_contiguous() or p.storage_offset() != offset:
+            return False
+        offset += p.numel()
+    return bool(offset == flat.storage_offset() + flat.numel())
