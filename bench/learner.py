@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
+import os
 import statistics
 import sys
 import time
@@ -125,6 +126,11 @@ class SBX(SB3):
 
     name = "sbx"
     library = "sbx"
+
+    def __init__(self, data: dict[str, np.ndarray], seed: int) -> None:
+        # one XLA thread, as torch gets one; read when jax initialises its CPU backend
+        os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+        super().__init__(data, seed)
 
     def extra_kwargs(self) -> dict[str, object]:
         return {}

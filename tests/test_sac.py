@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import shutil
 
 import numpy as np
 import pytest
@@ -348,6 +349,20 @@ def test_update_creates_no_tensor_on_the_default_device(fast: bool) -> None:
         got = inside.update(batch, n_updates=2)
     assert got == outside.update(batch, n_updates=2)
     assert all(torch.equal(v, _state(outside)[k]) for k, v in _state(inside).items())
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not any(shutil.which(cc) for cc in ("c++", "g++", "clang++")), reason="no C++ compiler")
+def test_compiled_fast_path_equals_the_eager_one() -> None:
+    """sac.compile: true runs the same gradients through torch.compile (tens of seconds to compile)."""
+    agents = [SACAgent(OBS, ACT, SACConfig(hidden=[16, 16], compile=c), seed=3) for c in (True, False)]
+    for call in range(3):
+        batch = random_batch(64, seed=20 + call)
+        compiled, eager = (agent.update(batch, n_updates=2) for agent in agents)
+        for key in METRIC_NAMES:
+            assert compiled[key] == pytest.approx(eager[key], rel=1e-5, abs=1e-6), key
+    assert torch.allclose(agents[0].flat_params, agents[1].flat_params, rtol=1e-5, atol=1e-6)
+    assert torch.allclose(agents[0].flat_target, agents[1].flat_target, rtol=1e-5, atol=1e-6)
 
 
 def test_agent_parameters_are_views_of_the_flat_buffers() -> None:

@@ -13,10 +13,19 @@ The one difference from SB3 / CleanRL, which step the critics before computing t
 the actor sees the critics of the start of the step rather than of its middle. Adam keeps separate
 moments per parameter, so one optimiser over all parameters equals one optimiser per network.
 
-:meth:`SACAgent.losses` writes the four losses with autograd: it is the readable reference. ``update``
-computes the same gradients with the hand-written backward passes of :mod:`common.sac.networks` (about a
-third faster at the default sizes, see ``docs/benchmarks.md``); ``tests/test_sac.py`` checks that the two
-agree for every parameter.
+Two paths compute an update, picked by ``SACConfig.fast``:
+
+- the **fast** path (default): :meth:`SACAgent.gradients`, the hand-written backward passes of
+  :mod:`common.sac.networks`, gives one flat gradient; :meth:`~common.sac.optim.Adam.step_flat` steps all
+  parameters at once (they, Adam's moments and step counts are views of flat buffers) and the polyak
+  update is one ``lerp_`` of the flat target buffer. ``SACConfig.compile`` compiles the gradients with
+  ``torch.compile``;
+- the **reference** path: :meth:`SACAgent.losses` writes the four losses with autograd (the readable
+  version), ``backward`` fills ``.grad``, Adam and polyak run per parameter.
+
+``tests/test_sac.py`` checks the hand-written gradients against autograd for every parameter, and the two
+paths against each other update by update. ``update(batch, n_updates=k)`` takes ``k`` steps in one call
+(the caller samples all their batches at once). Speed: ``docs/benchmarks.md``.
 """
 
 from __future__ import annotations

@@ -26,7 +26,7 @@ and the overhead per op is most of the time; the forward passes below call ``tor
 ``F.linear`` (see ``docs/benchmarks.md``).
 
 **Two ways to differentiate.** ``mlp`` / ``forward`` / ``Actor.sample`` are ordinary autograd code: the
-reference, used by ``SACAgent.losses`` and the tests. ``SACAgent.update`` instead runs the
+reference, used by ``SACAgent.losses`` (the ``fast: false`` path) and the tests. The fast path runs the
 ``*_saving`` forward passes and the hand-written vector-Jacobian products ``backward``,
 ``TwinQ.action_grad`` and ``Actor.sample_backward``, all under ``torch.no_grad()`` (the caller's; they do
 not enter it themselves, it costs microseconds): an autograd-recorded op costs several times a plain one
@@ -103,6 +103,7 @@ class _Layers(nn.Module):
         self._cache_params()
 
     def _cache_params(self) -> None:
+        # Call again after the parameters' storage changes (SACAgent makes them views of flat buffers).
         # Plain lists of (weight, bias): iterating a ParameterList on every call is measurably slower.
         # The detached aliases share storage with the parameters, so they follow every in-place update.
         self.params: list[tuple[torch.Tensor, torch.Tensor]] = list(zip(self.weights, self.biases, strict=True))
