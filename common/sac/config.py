@@ -69,7 +69,7 @@ class SACConfig:
     fast: bool = True
     """The update path: True runs the fused one (hand-written gradients, one flat Adam step, one polyak
     step), False the autograd reference (``backward`` through the losses, Adam and polyak per parameter).
-    Both compute the same update (``tests/test_sac.py``); the fused one is 2-3x faster (docs/benchmarks.md)."""
+    Both compute the same update (``tests/test_sac.py``); the fused one was ~1.7x faster here (docs/benchmarks.md)."""
 
     compile: bool = False
     """With ``fast``: compile the gradient computation with ``torch.compile`` (needs a C++ compiler on the
