@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from common.arl.run_config import RunConfig, load_run_config
+from common.config import path_is
 from common.keys import is_valid_id
 from common.messages import DEFAULT_LIMITS, Limits, RunShape
 from common.zenoh_session import ZENOH_HEADROOM, ZenohConfig
@@ -103,7 +104,7 @@ class ServiceConfig:
             errors.append(f"linger_s: must be 0 or more, got {self.linger_s}")
         if not 4096 <= self.max_message_bytes <= DEFAULT_LIMITS.max_message_bytes:
             errors.append(f"max_message_bytes: must be in [4096, {DEFAULT_LIMITS.max_message_bytes}]")
-        if self.credentials is not None and not Path(self.credentials).is_dir():
+        if self.credentials is not None and not path_is("dir", self.credentials):
             errors.append(f"credentials: no such folder {self.credentials!r} (make one with `arl credentials DIR`)")
         errors += [f"zenoh.{p}" for p in self.zenoh.validate()]
         return errors

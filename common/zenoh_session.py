@@ -46,11 +46,11 @@ import json
 import re
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Final, Literal
 
 import zenoh
 
+from common.config import path_is
 from common.messages import DEFAULT_LIMITS
 
 ZENOH_HEADROOM: Final = 1 << 20
@@ -110,7 +110,7 @@ class ZenohConfig:
             problems.append("connect: a client needs an endpoint to connect to (or multicast_scouting)")
         if self.mode == "router" and self.listen is None:
             problems.append("listen: a router needs explicit endpoints (Zenoh would listen on every interface)")
-        if self.config_file is not None and not Path(self.config_file).is_file():
+        if self.config_file is not None and not path_is("file", self.config_file):
             problems.append(f"config_file: no such file {self.config_file!r}")
         if self.connect_timeout_ms is not None and self.connect_timeout_ms < -1:
             problems.append("connect_timeout_ms: must be -1 (forever), 0 or positive")

@@ -6,10 +6,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TypeVar
 
-import yaml
-
 from common.arl.config import ARLConfig
-from common.config import ConfigError, load_yaml, parse
+from common.config import ConfigError, load_yaml, parse, safe_yaml, show
 from common.envs.factory import EnvConfig
 from common.sac.config import SACConfig
 
@@ -38,6 +36,10 @@ class RunConfig:
     adversary: SACConfig = field(default_factory=SACConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
 
+    def validate(self) -> list[str]:
+        # numpy's generators refuse negative seeds (an actor seeds one with it)
+        return [] if self.seed >= 0 else [f"seed: must be 0 or more, got {self.seed}"]
+
 
 R = TypeVar("R", bound=RunConfig)
 
@@ -52,7 +54,7 @@ def load_run_config(path: str | Path, overrides: list[str] | tuple[str, ...] = (
     for item in overrides:
         key, sep, raw = item.partition("=")
         if not sep or not key:
-            errors.append(f"--set {item!r}: expected KEY=VALUE")
+            errors.append(f"--set {show(item)}: expected KEY=VALUE")
             continue
         node = data
         parts = key.split(".")
@@ -62,7 +64,10 @@ def load_run_config(path: str | Path, overrides: list[str] | tuple[str, ...] = (
                 errors.append(f"{key}: {part} is not a mapping")
                 break
         else:
-            node[parts[-1]] = yaml.safe_load(raw)
+            try:
+                node[parts[-1]] = safe_yaml(raw, key, str(path))
+            except ConfigError as exc:
+                errors += exc.errors
     if errors:
         raise ConfigError(errors, str(path))
     return parse(cls, data, source=str(path))

@@ -98,14 +98,20 @@ class NumpyPolicy:
         is standard normal, drawn from ``rng`` (default: this policy's own generator) unless given --
         passing the same ``noise`` to ``SACAgent.act`` gives the same actions (the parity test does).
         """
-        mean, log_std = self.distribution(obs)
-        if deterministic:
-            u = mean
-        else:
-            if noise is None:
-                noise = (self.rng if rng is None else rng).standard_normal(mean.shape, dtype=np.float32)
-            u = mean + np.exp(log_std) * np.asarray(noise, dtype=np.float32).reshape(mean.shape)
-        action = np.tanh(u)
+        with np.errstate(over="ignore", invalid="ignore"):  # see below
+            mean, log_std = self.distribution(obs)
+            if deterministic:
+                u = mean
+            else:
+                if noise is None:
+                    noise = (self.rng if rng is None else rng).standard_normal(mean.shape, dtype=np.float32)
+                u = mean + np.exp(log_std) * np.asarray(noise, dtype=np.float32).reshape(mean.shape)
+            action = np.tanh(u)
+        # Finite weights can still overflow float32 (inf - inf = NaN inside the net): an action the policy
+        # cannot say is 0, the middle of the box, so an actor never steps, stores or sends a NaN
+        # (bench/fuzz.py's guard/weights found it).
+        if not np.isfinite(action).all():
+            action = np.nan_to_num(action, nan=0.0)
         return action[0] if np.ndim(obs) == 1 else action
 
 
