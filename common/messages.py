@@ -181,8 +181,10 @@ class RunShape:
 class TransitionBatch:
     """``n`` consecutive-or-not transitions of one role from one actor, with their provenance.
 
-    ``rewards`` are the environment's rewards; for adversary transitions the adversary learner replaces
-    them with ``-V_P(next_obs)``. Evaluation episodes send no transitions.
+    ``rewards`` are the environment's for the protagonist; for the adversary 0 on a step that did not end
+    the task (its learner puts ``-V_P(next_obs)`` there whenever it samples) and the fixed terminal reward
+    of :func:`common.arl.episode.adversary_terminal_reward` on one that did. Evaluation episodes send no
+    transitions. docs/protocol.md section 10.3 has the rules.
     """
 
     KIND: ClassVar[str] = "transitions"
@@ -202,7 +204,7 @@ class TransitionBatch:
     obs: np.ndarray
     """float32 [n, obs_dim]."""
     actions: np.ndarray
-    """float32 [n, act_dim], as applied to the env (after squashing/scaling)."""
+    """float32 [n, act_dim]: the policy's action in ``[-1, 1]``, before it is mapped onto the env's box."""
     rewards: np.ndarray
     """float32 [n]."""
     next_obs: np.ndarray
@@ -246,13 +248,15 @@ class EpisodeReport:
     terminated: bool
     """The episode ended in a terminal state (rather than by its time limits)."""
     adversary_steps: int
+    """Env steps of the adversary (held ones included: ``ceil(adversary_steps / repeat)`` decisions)."""
     protagonist_steps: int
     adversary_version: int
     """Version of the adversary policy on its last step (0 when it took none or had no weights)."""
     protagonist_version: int
     """Version of the protagonist policy on its last step."""
     actor_steps: int
-    """The actor's cumulative training steps (both roles) including this episode: flow control."""
+    """The actor's cumulative training transitions (protagonist steps, adversary decisions) including this
+    episode: what credits count (flow control)."""
     handover: tuple[float, ...] = ()
     """The observation the protagonist started from (where the adversary left it; the start itself
     without an adversary), or where the adversary's step ended the task (schema 4; an instrument)."""
