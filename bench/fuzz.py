@@ -327,7 +327,8 @@ def mutate_structure(wire: dict[str, Any], rng: np.random.Generator, make: Calla
             if isinstance(v, bool):
                 parent[key] = int(v)
             elif isinstance(v, int):
-                parent[key] = [float(v), str(v), v != 0, -v - 1, v + 2**63][int(rng.integers(5))]
+                as_float = float(v) if abs(v) < 2**1000 else math.inf
+                parent[key] = [as_float, str(v), v != 0, -v - 1, v + 2**63][int(rng.integers(5))]
             elif isinstance(v, float):
                 parent[key] = [int(v) if math.isfinite(v) else 0, str(v), -v][int(rng.integers(3))]
             elif isinstance(v, str):
