@@ -1,9 +1,10 @@
 """Fuzzing of every decoder, the services' guard paths and the config loaders (not a test):
 ``python bench/fuzz.py`` (1,000,000 cases), ``--quick`` (a short version), ``--cases N``, ``--seed S``.
 
-The generator is **mutation-based** and written here (numpy's seeded ``Generator``, no hypothesis: it is
-about 20 times faster per case, which a million cases need; ``tests/test_fuzz.py`` adds hypothesis's
-property-based strategies on top, and runs :func:`run` with ``--quick``'s budget). Each case starts
+The generator is **mutation-based** and written here (numpy's seeded ``Generator``, no hypothesis: under
+1 ms a case, where hypothesis's strategies took about 50 ms an example on the same machine, too slow for a
+million; ``tests/test_fuzz.py`` adds hypothesis's property-based strategies on top, and runs :func:`run`
+for a few thousand cases). Each case starts
 from a valid message or config and is then damaged at one of three levels:
 
 - **bytes**: random bytes; byte flips, truncation, insertion, deletion, splices of two messages; msgpack

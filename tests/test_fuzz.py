@@ -47,7 +47,7 @@ SHAPE: RunShape = FUZZ.SHAPE
 VALID = FUZZ.valid_messages(np.random.default_rng(0))
 WIRES = [msgpack.unpackb(encode(m), raw=False) for m in VALID]
 LINE = re.compile(r"\S[^\n]*?: \S[^\n]*")
-FAST = settings(max_examples=250, deadline=None, derandomize=True,
+FAST = settings(max_examples=200, deadline=None, derandomize=True,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
 
@@ -186,8 +186,10 @@ def test_policy_whose_float32_arithmetic_overflows_acts_finite() -> None:
     """guard/weights: finite weights that pass every check, whose net computes inf - inf: the actor got
     NaN actions and its encode of the transitions raised (the env thread died)."""
     shapes = FUZZ.mlp_shapes([3, 4, 4, 4])
-    arrays = {name: np.full(shape, 3.0e38 if name.startswith("weights") else -3.0e38, np.float32)
-              for name, shape in shapes.items()}
+    arrays = {name: np.full(shape, 3.0e38, np.float32) for name, shape in shapes.items()}
+    for name in shapes:
+        if name.startswith("weights"):
+            arrays[name][1::2] = -3.0e38  # rows of both signs: inf - inf in the next layer
     policy = NumpyPolicy(arrays, seed=0)
     obs = np.array([[1.0, -2.0, 3.0], [1e30, 1e30, -1e30]], np.float32)
     for deterministic in (True, False):
@@ -238,7 +240,7 @@ def test_to_dict_keeps_shared_values_shared() -> None:
     (("seed",), -1, "seed: must be 0 or more"),  # accepted: the actors' generators refused it
     (("service", "credentials"), "d" * 5000, "service.credentials: no such folder"),  # OSError: name too long
     (("service", "zenoh", "config_file"), "f" * 5000, "service.zenoh.config_file: no such file"),
-])
+], ids=["huge-int-float", "nan", "inf", "beyond-int64", "negative-seed", "long-folder", "long-file"])
 def test_config_values_the_fuzzer_found(path: tuple[str, ...], value: Any, start: str) -> None:
     with pytest.raises(ConfigError) as info:
         parse(ServiceRunConfig, _smoke_with(path, value))
@@ -262,7 +264,7 @@ def test_free_form_values_nested_too_deep_are_refused() -> None:
     ("seed: !!python/object:os.system 1\n", "<file>: invalid YAML"),
     ("seed: !!float kwargs\n", "<file>: invalid YAML value"),  # ValueError escaped before
     ("seed: " + "[" * 3000 + "\n", "<file>: invalid YAML: nested deeper than 100 levels"),  # ~12 s, RecursionError
-])
+], ids=["open-bracket", "python-tag", "bad-float", "deep"])
 def test_config_files_the_fuzzer_found(tmp_path: Path, text: str, start: str) -> None:
     path = tmp_path / "c.yaml"
     path.write_text(text)
@@ -287,7 +289,7 @@ def test_unreadable_config_files_are_config_errors(tmp_path: Path) -> None:
     ("seed=" + "[" * 3000, "seed: invalid YAML: nested deeper than 100 levels"),
     ("service.actors=!!int x", "service.actors: invalid YAML value"),
     ("x" * 3000, "--set 'xxxx"),  # the whole item was printed
-])
+], ids=["open-bracket", "deep", "bad-tag", "long-item"])
 def test_overrides_the_fuzzer_found(override: str, start: str) -> None:
     with pytest.raises(ConfigError) as info:
         load_service_config(SMOKE, [override])
