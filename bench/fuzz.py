@@ -372,7 +372,7 @@ class Fuzzer:
         self.tmp = Path(tempfile.mkdtemp(prefix="arl-fuzz-"))
         self.gate_state: list[Any] = [PhaseGate(DropCounter()), -1]
         self.seq_seen = SeqSeen()
-        self.seq_counted: dict[tuple[str, int], int] = {}
+        self.seq_counted: dict[tuple[str, int, bytes], int] = {}
 
     # --- inputs ---------------------------------------------------------------------------------
     def message_bytes(self, pool: list[bytes] | None = None) -> bytes:
@@ -509,8 +509,8 @@ class Fuzzer:
             out.note(next(iter(drops.snapshot())))
             return
         out.accepted += 1
-        first = self.seq_seen.first_time(msg.actor_id, msg.seq)
-        key = (msg.actor_id, msg.seq)
+        first = self.seq_seen.first_time(msg.actor_id, msg.seq, data)
+        key = (msg.actor_id, msg.seq, data)  # a replay is the same bytes again (services/guard.py)
         count = self.seq_counted.get(key, 0) + (1 if first else 0)
         check(count == 1, f"batch {key} ingested {count} times")
         self.seq_counted[key] = count

@@ -3,66 +3,32 @@
 from __future__ import annotations
 
 import json
-import os
 import re
 import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from common.checkpoint_set import latest_set
-from common.keys import RunKeys
+from common.messages import Status
 from common.sac.arrays import load_npz
-from common.service_config import load_service_config
-from common.zenoh_session import open_session
-from services.launch import query_status
-from tests.test_service import (
-    ROOT,
-    RUN_TIMEOUT_S,
-    SMOKE,
-    _env,
-    check_complete_run,
-    learner_counters,
-    metrics,
-    transitions_sent,
-)
+from tests.test_service import check_complete_run, learner_counters, metrics, run_and_kill, transitions_sent
 
 
 def test_a_learner_killed_mid_phase_is_restarted_and_its_replay_holds_every_transition_once(tmp_path: Path) -> None:
-    args = [sys.executable, "-m", "common.cli", "run", str(SMOKE), "--out", str(tmp_path), "--quiet",
-            "--set", "arl.iterations=4", "--set", "arl.adversary_episodes=10", "--set", "arl.protagonist_episodes=10",
-            "--set", "service.max_lag_steps=48", "--set", "service.checkpoint_every_updates=60"]
-    launcher = subprocess.Popen(args, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    killed = None
-    try:
-        deadline = time.monotonic() + 90
-        while not (tmp_path / "config.yaml").is_file() and time.monotonic() < deadline:
-            time.sleep(0.1)
-        cfg = yaml.safe_load((tmp_path / "config.yaml").read_text())
-        keys = RunKeys(cfg["service"]["run_id"])
-        observer = load_service_config(tmp_path / "config.yaml").service.zenoh_client(None, "observer")
-        with open_session(observer) as session:
-            # Killed once a checkpoint set exists and more has been ingested since: that part is what
-            # would be lost without the actors' retain buffers.
-            while killed is None and time.monotonic() < deadline:
-                found = latest_set(tmp_path / "checkpoints" / "protagonist")
-                for st in query_status(session, keys, "learner_protagonist", timeout_s=0.5):
-                    if found is not None and st.counters["ingested"] > found.meta.get("ingested", 0) + 40 \
-                            and st.counters["ingested"] > 200:
-                        os.kill(int(st.info["pid"]), signal.SIGKILL)
-                        killed = st
-                time.sleep(0.05)
-        assert killed is not None, "the protagonist learner never got going"
-        out, _ = launcher.communicate(timeout=RUN_TIMEOUT_S)
-    finally:
-        if launcher.poll() is None:
-            launcher.send_signal(signal.SIGINT)
-            launcher.wait(timeout=30)
-    summary = check_complete_run(tmp_path, subprocess.CompletedProcess(args, launcher.returncode, out, ""))
+    ckpt = tmp_path / "checkpoints" / "protagonist"
+
+    def ready(st: Status) -> bool:
+        """Once a checkpoint set exists and more has been ingested since: that part is what would be lost
+        without the actors' retain buffers."""
+        found = latest_set(ckpt)
+        return (found is not None and st.counters["ingested"] > found.meta.get("ingested", 0) + 40
+                and st.counters["ingested"] > 200)
+
+    proc = run_and_kill(tmp_path, ["arl.iterations=4", "arl.adversary_episodes=10", "arl.protagonist_episodes=10",
+                                   "service.max_lag_steps=48", "service.checkpoint_every_updates=60"],
+                        "learner_protagonist", ready)
+    summary = check_complete_run(tmp_path, proc)
     assert summary["episodes"]["duplicates"] == 0
     restarts = [json.loads(line) for line in (tmp_path / "restarts.jsonl").read_text().splitlines()]
     assert [(r["service"], r["exit_code"]) for r in restarts] == [("learner_protagonist", -signal.SIGKILL)]

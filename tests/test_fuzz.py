@@ -92,7 +92,7 @@ def test_valid_messages_with_hostile_fields_decode_or_drop(index: int, data: st.
         action = data.draw(st.sampled_from(["replace", "array", "delete", "add"]))
         if action == "replace":
             wire[key] = data.draw(msgpack_values)
-        elif action == "array" and isinstance(wire[key], dict):
+        elif action == "array" and isinstance(wire[key], dict) and wire[key]:
             arr = dict(wire[key])
             part = data.draw(st.sampled_from(sorted(arr)))
             arr[part] = data.draw(msgpack_values | st.lists(st.integers(-5, 2**40), max_size=9))

@@ -13,7 +13,6 @@ Every loop is bounded; every session is closed; processes are signalled by PID o
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
@@ -27,6 +26,7 @@ from common.keys import RunKeys
 from common.service_config import ServiceConfig, load_service_config
 from common.zenoh_session import open_session
 from services.launch import query_status
+from tests.test_attacks import _wait_counting
 from tests.test_service import ROOT, SMOKE, _env, check_complete_run, metrics
 
 
@@ -35,17 +35,6 @@ def _launch(out: Path, *overrides: str) -> subprocess.Popen[str]:
     for item in overrides:
         args += ["--set", item]
     return subprocess.Popen(args, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-
-
-def _wait_counting(out: Path, launcher: subprocess.Popen[str], at_least: int, timeout_s: float = 90) -> None:
-    state = out / "coordinator_state.json"
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        assert launcher.poll() is None, launcher.communicate()[0]
-        if state.is_file() and json.loads(state.read_text())["totals"]["counted"] >= at_least:
-            return
-        time.sleep(0.05)
-    raise AssertionError("the run did not start counting")
 
 
 def _finish(launcher: subprocess.Popen[str], timeout_s: float) -> subprocess.CompletedProcess[str]:

@@ -13,6 +13,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +24,7 @@ import zenoh
 
 from common.checkpoint_set import CheckpointSet, latest_set
 from common.keys import RunKeys
+from common.messages import Status
 from common.service_config import load_service_config
 from common.zenoh_session import loopback_client_config, open_session
 from services.launch import query_status
@@ -251,33 +253,43 @@ def test_updates_per_transition_do_not_depend_on_the_number_of_actors(tmp_path: 
 
 
 @pytest.mark.slow
-def test_an_actor_killed_mid_run_leaves_the_run_going_with_exact_counts(tmp_path: Path) -> None:
-    args = [sys.executable, "-m", "common.cli", "run", str(SMOKE), "--out", str(tmp_path), "--quiet",
-            "--set", "service.actors=3", "--set", "arl.iterations=3", "--set", "arl.adversary_episodes=10",
-            "--set", "arl.protagonist_episodes=10", "--set", "service.max_lag_steps=32"]
+def run_and_kill(out: Path, overrides: list[str], service: str,
+                 ready: Callable[[Status], bool]) -> subprocess.CompletedProcess[str]:
+    """``arl run`` of the smoke config with ``overrides``; SIGKILL the first process of ``service`` whose
+    status makes ``ready`` true (asked as the read-only observer, as `arl status`); wait for the run."""
+    args = [sys.executable, "-m", "common.cli", "run", str(SMOKE), "--out", str(out), "--quiet"]
+    for item in overrides:
+        args += ["--set", item]
     launcher = subprocess.Popen(args, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     killed = None
     try:
-        deadline = time.monotonic() + 60
-        while (tmp_path / "config.yaml").is_file() is False and time.monotonic() < deadline:
+        deadline = time.monotonic() + 90
+        while not (out / "config.yaml").is_file() and time.monotonic() < deadline:
             time.sleep(0.1)
-        cfg = yaml.safe_load((tmp_path / "config.yaml").read_text())
+        cfg = yaml.safe_load((out / "config.yaml").read_text())
         keys = RunKeys(cfg["service"]["run_id"])
-        observer = load_service_config(tmp_path / "config.yaml").service.zenoh_client(None, "observer")
+        observer = load_service_config(out / "config.yaml").service.zenoh_client(None, "observer")
         with open_session(observer) as session:  # the run is secure: read-only, as `arl status`
             while killed is None and time.monotonic() < deadline:
-                for st in query_status(session, keys, "actor", timeout_s=0.5):
-                    if st.process_id == "actor-1" and st.counters["steps"] > 20:
+                for st in query_status(session, keys, service, timeout_s=0.5):
+                    if killed is None and ready(st):
                         os.kill(int(st.info["pid"]), signal.SIGKILL)
                         killed = st
                 time.sleep(0.05)
-        assert killed is not None, "actor-1 never got going"
-        out, _ = launcher.communicate(timeout=RUN_TIMEOUT_S)
+        assert killed is not None, f"no {service} process got going"
+        text, _ = launcher.communicate(timeout=RUN_TIMEOUT_S)
     finally:
         if launcher.poll() is None:
             launcher.send_signal(signal.SIGINT)
             launcher.wait(timeout=30)
-    summary = check_complete_run(tmp_path, subprocess.CompletedProcess(args, launcher.returncode, out, ""))
+    return subprocess.CompletedProcess(args, launcher.returncode, text, "")
+
+
+def test_an_actor_killed_mid_run_leaves_the_run_going_with_exact_counts(tmp_path: Path) -> None:
+    proc = run_and_kill(tmp_path, ["service.actors=3", "arl.iterations=3", "arl.adversary_episodes=10",
+                                   "arl.protagonist_episodes=10", "service.max_lag_steps=32"],
+                        "actor", lambda st: st.process_id == "actor-1" and st.counters["steps"] > 20)
+    summary = check_complete_run(tmp_path, proc)
     left = [m for m in metrics(tmp_path) if m["kind"] == "membership" and m["event"] == "leave"]
     assert any(m["process_id"] == "actor-1" for m in left)
     assert summary["episodes"]["duplicates"] == 0
