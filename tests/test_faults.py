@@ -53,3 +53,21 @@ def test_a_learner_killed_mid_phase_is_restarted_and_its_replay_holds_every_tran
         assert counters["seq_gaps"] == 0, role
         sent[role] = len(rows)
     assert sum(sent.values()) == transitions_sent(tmp_path)
+
+
+def test_the_coordinator_state_never_counts_a_metrics_line_a_crash_lost(tmp_path: Path) -> None:
+    """The state file is written only after the metrics lines it counts are flushed, and records how far
+    they went; a resume drops lines written after it (a crash between the two writes)."""
+    from types import SimpleNamespace
+
+    from services.coordinator.loop import _persist, _truncate_metrics
+
+    state, path = tmp_path / "coordinator_state.json", tmp_path / "metrics.jsonl"
+    core = SimpleNamespace(snapshot=lambda: {"clock": {"phase": "adversary"}})
+    with path.open("a") as metrics:
+        metrics.write('{"kind": "episode", "counted": true}\n')  # still in the buffer: a SIGKILL would lose it
+        _persist(state, core, metrics)  # type: ignore[arg-type]
+        assert json.loads(state.read_text())["metrics_bytes"] == path.stat().st_size > 0  # flushed first
+        metrics.write('{"kind": "episode", "counted": true, "after": "the state"}\n')
+    _truncate_metrics(path, json.loads(state.read_text())["metrics_bytes"])
+    assert path.read_text().splitlines() == ['{"kind": "episode", "counted": true}']

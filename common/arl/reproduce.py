@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from common.checkpoint_set import latest_set
 from common.config import to_dict
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -250,7 +251,10 @@ def trials(run_dir: Path, n: int = TRIALS) -> dict[str, Any]:
         obs_dim = int(np.prod(env.observation_space.shape or ()))
         act_dim = int(np.prod(env.action_space.shape or ()))
         agent = SACAgent(obs_dim, act_dim, cfg.protagonist, seed=cfg.seed)
-        agent.load_checkpoint(run_dir / "checkpoints" / "protagonist" / "agent.npz")
+        found = latest_set(run_dir / "checkpoints" / "protagonist")
+        if found is None:
+            raise ValueError(f"{run_dir}: no protagonist checkpoint to run the trials with")
+        agent.load_checkpoint(found.file("agent.npz"))
         starts = {"test": env.get_wrapper_attr("eval_starts")(), "train": env.get_wrapper_attr("train_starts")()}
         out: dict[str, Any] = {"trials": n, "policy": "stochastic"}
         for kind, points in starts.items():

@@ -39,6 +39,7 @@ from common.arl.run_config import EvalConfig, RunConfig, load_run_config
 
 __all__ = ["EvalConfig", "RunConfig", "TrainResult", "load_run_config", "train", "train_from_file"]
 from common.arl.schedule import PhaseClock
+from common.checkpoint_set import write_set
 from common.config import ConfigError, to_dict
 from common.envs.factory import make_env
 from common.envs.starts import horizon
@@ -197,8 +198,9 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
                "final_success_rate": final["success_rate"], "final_mean_return": final["mean_return"],
                "figures": figures}
     (run_dir / "results.json").write_text(json.dumps(summary, indent=1))
-    (run_dir / "checkpoints" / PROTAGONIST).mkdir(parents=True, exist_ok=True)  # as arl run's, for later trials
-    protagonist.agent.save_checkpoint(run_dir / "checkpoints" / PROTAGONIST / "agent.npz")
+    # A checkpoint set, as arl run's learners write (common/checkpoint_set.py): for later trials
+    write_set(run_dir / "checkpoints" / PROTAGONIST, {"agent.npz": protagonist.agent.save_checkpoint},
+              meta={"role": PROTAGONIST, "updates": protagonist.updates})
     if not quiet:
         print(f"done: {episode} episodes, {env_steps} env steps in {wall:.1f} s; final success rate from "
               f"{len(final['per_start'])} test starts {final['success_rate']:.2f}; results in {run_dir}")

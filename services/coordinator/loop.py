@@ -75,6 +75,8 @@ def run(args: ServiceArgs) -> int:
     core = CoordinatorState(cfg, drops, lambda: list(eval_starts(eval_env)), measure, pid,
                             {"pid": os.getpid(), "run_dir": str(run_dir)})
     lock = threading.Lock()  # the core is single-threaded: the loop and the queryables take turns
+    if state_path.is_file():
+        _truncate_metrics(run_dir / "metrics.jsonl", json.loads(state_path.read_text()).get("metrics_bytes"))
     metrics = (run_dir / "metrics.jsonl").open("a")
     board = Board(run_dir / "tensorboard")
     announcement: dict[str, bytes] = {}  # what the phase queryable answers: the last announcement
@@ -201,7 +203,7 @@ def run(args: ServiceArgs) -> int:
                 if core.finished:
                     finish(run_dir, cfg, core.evaluations, core.totals, core.counts, eval_env, say,
                            core.hardware_evals)
-                write_json_atomic(state_path, core.snapshot(), indent=None)
+                _persist(state_path, core, metrics)
                 carry_out(core.announce(time.time()))  # the last word: done, or where it stopped
         finally:
             metrics.close()
@@ -239,7 +241,24 @@ def _carry_out(d: Decisions, core: CoordinatorState, say: Any, metrics: Any, boa
     if d.hardware_evaluation:
         write_json_atomic(run_dir / "hardware_evaluations.json", core.hardware_evals)
     if d.persist:
-        write_json_atomic(state_path, core.snapshot(), indent=None)
+        _persist(state_path, core, metrics)
+
+
+def _persist(state_path: Any, core: CoordinatorState, metrics: Any) -> None:
+    """The state file, and how far ``metrics.jsonl`` went with it: its lines are flushed first, so the state
+    never counts an episode whose line a crash lost (seen in the compose chaos test: the coordinator
+    SIGKILLed with a second of lines in its buffer)."""
+    metrics.flush()
+    write_json_atomic(state_path, {**core.snapshot(), "metrics_bytes": os.fstat(metrics.fileno()).st_size},
+                      indent=None)
+
+
+def _truncate_metrics(path: Any, size: Any) -> None:
+    """On resume: drop the lines written after the last state file (a crash between the two): they belong
+    to what the resumed coordinator does again."""
+    if isinstance(size, int) and path.is_file() and path.stat().st_size > size:
+        with path.open("r+b") as f:
+            f.truncate(size)
 
 
 def finish(run_dir: Any, cfg: Any, evaluations: list[dict[str, Any]], totals: dict[str, int],
