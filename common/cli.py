@@ -112,33 +112,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_run)
 
     p = sub.add_parser("status", help="print the status of every process of a running run")
-    p.add_argument("run", help="the run directory (holding its resolved config.yaml) or its config file")
-    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                   help="Zenoh endpoint of the run's router (default: the one in the config)")
+    _running_run_args(p, "arl status logs in as the read-only observer")
     p.add_argument("--json", action="store_true", help="one JSON object per process")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="the same overrides as arl run got (e.g. --set service.run_id=mine), applied to the config")
-    p.add_argument("--credentials", default=None, metavar="DIR",
-                   help="the run's credentials folder (default: the config's service.credentials); "
-                        "arl status logs in as the read-only observer")
     p.set_defaults(func=_status)
 
     p = sub.add_parser("estop", help="engage the emergency stop of a run's robots (latched), or release it")
-    p.add_argument("run", help="the run directory (holding its resolved config.yaml) or its config file")
+    _running_run_args(p, "a release needs the operator's")
     p.add_argument("--release", action="store_true", help="release a latched e-stop (needs the operator's credentials)")
     p.add_argument("--reason", default="", help="why (shown in every driver's status and log)")
-    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                   help="Zenoh endpoint of the run's router (default: the one in the config)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="the run's overrides")
-    p.add_argument("--credentials", default=None, metavar="DIR", help="the run's credentials folder")
     p.set_defaults(func=_estop)
 
     p = sub.add_parser("operator", help="the robot operator's terminal: robot states, resets to confirm")
-    p.add_argument("run", help="the run directory (holding its resolved config.yaml) or its config file")
-    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                   help="Zenoh endpoint of the run's router (default: the one in the config)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="the run's overrides")
-    p.add_argument("--credentials", default=None, metavar="DIR", help="the run's credentials folder (operator)")
+    _running_run_args(p, "it logs in as the operator")
     p.set_defaults(func=_operator)
 
     p = sub.add_parser("credentials", help="make a folder of fresh Zenoh credentials (one per role) for a run")
@@ -175,6 +160,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--episodes", type=int, default=3, help="random episodes per environment and start kind")
     p.set_defaults(func=_demo)
     return parser
+
+
+def _running_run_args(p: argparse.ArgumentParser, who: str) -> None:
+    """The arguments of a command that joins a running run: where it is, how to reach and log in to it."""
+    p.add_argument("run", help="the run directory (holding its resolved config.yaml) or its config file")
+    p.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                   help="Zenoh endpoint of the run's router (default: the one in the config)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="the same overrides as arl run got (e.g. --set service.run_id=mine), applied to the config")
+    p.add_argument("--credentials", default=None, metavar="DIR",
+                   help=f"the run's credentials folder (default: the config's service.credentials); {who}")
 
 
 def main(argv: list[str] | None = None) -> int:

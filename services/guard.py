@@ -148,8 +148,8 @@ class SeqSeen:
     def __init__(self) -> None:
         self.seen: dict[str, dict[int, set[bytes]]] = {}
         self._top: dict[tuple[str, int], int] = {}
-        self._count: dict[tuple[str, int], int] = {}
         self._prefix: dict[tuple[str, int], int] = {}
+        self._holes = 0  # kept as seqs arrive: read per ingested batch, so no scan
 
     def first_time(self, actor_id: str, seq: int, data: bytes) -> bool:
         return self._add(actor_id, seq, hashlib.blake2b(data, digest_size=16).digest())
@@ -160,16 +160,17 @@ class SeqSeen:
         if digest in digests:
             return False
         if not digests:  # a seq seen for the first time (whatever its bytes): the stream's counts
-            stream = (actor_id, seq >> SEQ_EPOCH_SHIFT)
-            self._top[stream] = max(seq, self._top.get(stream, -1))
-            self._count[stream] = self._count.get(stream, 0) + 1
+            epoch = seq >> SEQ_EPOCH_SHIFT
+            stream = (actor_id, epoch)
+            top = self._top.get(stream, (epoch << SEQ_EPOCH_SHIFT) - 1)
+            self._holes += seq - top - 1 if seq > top else -1  # new holes below it, or one filled
+            self._top[stream] = max(seq, top)
         digests.add(digest)
         return True
 
     def holes(self) -> int:
         """Seqs not (yet) seen below the newest one seen, over all streams: lost in transit, or still to come."""
-        return sum(top - (epoch << SEQ_EPOCH_SHIFT) + 1 - self._count[(actor, epoch)]
-                   for (actor, epoch), top in self._top.items())
+        return self._holes
 
     def watermarks(self) -> dict[str, int]:
         """Per actor, in its newest stream, the highest seq with every seq of the stream up to it seen
