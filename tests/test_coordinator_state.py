@@ -18,7 +18,7 @@ import pytest
 from common.config import ConfigError
 from common.messages import DropCounter, EpisodeReport, Status, Tickets, Weights
 from common.service_config import load_service_config
-from services.coordinator.state import CoordinatorState, Decisions
+from services.coordinator.state import RESUME_SEQ_GAP, CoordinatorState, Decisions
 
 SMOKE = Path(__file__).resolve().parents[1] / "configs" / "smoke.yaml"
 LEARNERS = ("learner_protagonist", "learner_adversary")
@@ -221,7 +221,7 @@ def test_a_resume_with_tickets_out_runs_exactly_the_rest_of_the_phase() -> None:
     saved = sim.core.snapshot()
     again = Sim("service.envs_per_actor=2")
     again.core.resume(saved, [])
-    assert again.core.clock.episodes_in_phase == 1 and again.core.seq == saved["seq"] + 1
+    assert again.core.clock.episodes_in_phase == 1 and again.core.seq == saved["seq"] + 1 + RESUME_SEQ_GAP
     again.tick()
     assert sum(again.core.outstanding(a) for a in again.core.credits) == 3  # quota - counted, no more
     again.work(("actor-0", "actor-1"))

@@ -57,6 +57,8 @@ FRESH_STATUS_S = 1.0
 """A learner whose last status is older than this (or ten status periods) is not known to be caught up."""
 MAX_LEASE_STEP_S = 1.0
 """Most lease time one tick adds: a coordinator that was itself frozen saw nobody, so blames nobody."""
+RESUME_SEQ_GAP = 1_000_000
+"""Added to the saved ``seq`` on resume: more than it announces between two state files (20 Hz for 13 h)."""
 
 
 def learners_of(cfg: ServiceRunConfig) -> list[str]:
@@ -168,13 +170,24 @@ class CoordinatorState:
             setattr(self.clock, name, saved["clock"][name])
         self.counts.update(saved["counts"])
         self.totals.update(saved["totals"])
-        self.seq = int(saved["seq"]) + 1
+        # Past every seq it announced: heartbeats after the last state file are not in it, and receivers
+        # ignore a seq at or below the one they applied (a restart alone, with the others still running,
+        # went unheard until its seq caught up). A jump this large is confirmed at its phase queryable.
+        self.seq = int(saved["seq"]) + 1 + RESUME_SEQ_GAP
         self.evaluations = list(evaluations)
         self.last_eval = self.evaluations[-1] if self.evaluations else {}
         # Tickets out when it stopped are void: their episodes may never come (arl run restarts every
-        # process, under the same ids); one that does come is counted if the phase still needs it.
-        self.reported.update(saved.get("tickets", {}).get("reported", {}))
-        self.issued.update(self.reported)
+        # process, under the same ids); one that does come is dropped (``no_ticket``: the ids are not kept).
+        # But an actor still running (the coordinator restarted alone) counts the tickets it started in this
+        # phase against the announced ``issued``: that count resumes above anything it can have started
+        # (``envs_per_actor`` at once), so every ticket issued from now on is one it has not started (else it
+        # took a new ticket for one it had, and the phase waited for it for good: seen, a SIGKILL mid-phase).
+        tickets = saved.get("tickets", {})
+        self.reported.update(tickets.get("reported", {}))
+        for actor in set(self.reported) | set(tickets.get("issued", {})):
+            issued = max(int(tickets.get("issued", {}).get(actor, 0)), self.reported[actor] + self.svc.envs_per_actor)
+            self.issued[actor] = issued
+            self.voided[actor] = issued - self.reported[actor]
         self.eval_rounds = int(saved.get("eval", {}).get("rounds", 0))
         was = saved.get("eval", {}).get("active")
         if was is not None:  # a round cut short: run it again, from scratch
@@ -511,6 +524,7 @@ class CoordinatorState:
             self.ticket_history.setdefault(actor, set()).add(ticket_id)
             free -= 1
             given = True
+            self._out.persist = True  # the state file holds every ticket issued (see resume)
         return given
 
     def _learners_ready(self) -> bool:
