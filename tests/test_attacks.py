@@ -26,17 +26,16 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytest
 import yaml
 import zenoh
 
 from common.keys import RunKeys
-from common.messages import EpisodeReport, PhaseAnnouncement, Tickets, TransitionBatch, Weights, encode
+from common.messages import PhaseAnnouncement, Tickets, TransitionBatch, encode
 from common.service_config import ServiceConfig
 from common.zenoh_session import loopback_client_config, open_session
-from services.guard import mlp_shapes
 from services.launch import query_status
+from tests.test_hostile import HOSTILE
 from tests.test_service import ROOT, SMOKE, _env, check_complete_run, learner_counters, transitions_sent
 
 BLOCK = zenoh.CongestionControl.BLOCK
@@ -81,35 +80,11 @@ def _statuses(session: zenoh.Session, keys: RunKeys) -> dict[str, Any]:
     return {st.process_id: st for st in query_status(session, keys, timeout_s=1.0)}
 
 
-def _weights(keys: RunKeys, role: str, version: int, obs_dim: int = 2, act_dim: int = 2) -> bytes:
-    shapes = mlp_shapes([obs_dim, 64, 64, 2 * act_dim])  # smoke.yaml: hidden [64, 64]
-    tensors = {name: np.full(shape, 0.5, np.float32) for name, shape in shapes.items()}
-    return encode(Weights(run_id=keys.run_id, role=role, net="policy", version=version,  # type: ignore[arg-type]
-                          tensors=tensors, meta={}))
-
-
-def _done(keys: RunKeys, seq: int) -> bytes:
-    return encode(PhaseAnnouncement(
-        run_id=keys.run_id, seq=seq, iteration=119, iterations=120, phase="done", quota=0, counted=0,
-        adversary_version=0, protagonist_version=0, value_version=0, credits=None, tickets=None,
-        eval_round=0, eval_version=0, eval_starts=None))
-
-
-def _report(keys: RunKeys, actor_id: str, episode_id: int, iteration: int, phase: str) -> bytes:
-    return encode(EpisodeReport(
-        run_id=keys.run_id, actor_id=actor_id, episode_id=episode_id, iteration=iteration, phase=phase,  # type: ignore[arg-type]
-        is_eval=False, start="train", start_index=-1, protagonist_return=99.0, adversary_return=0.0, success=True,
-        terminated=True, adversary_steps=1, protagonist_steps=1, adversary_version=0, protagonist_version=0,
-        actor_steps=2))
-
-
-def _batch(keys: RunKeys, actor_id: str, seq: int) -> bytes:
-    n = 8
-    return encode(TransitionBatch(
-        run_id=keys.run_id, role="protagonist", actor_id=actor_id, seq=seq, iteration=0, phase="protagonist",
-        episode_ids=np.zeros(n, np.int64), policy_versions=np.zeros(n, np.int64),
-        obs=np.zeros((n, 2), np.float32), actions=np.zeros((n, 2), np.float32), rewards=np.full(n, 50.0, np.float32),
-        next_obs=np.zeros((n, 2), np.float32), terminated=np.ones(n, bool), truncated=np.zeros(n, bool)))
+# The forged messages: bench/hostile.py's builders (its hostile load sends them by the ten thousand).
+_weights = HOSTILE.forged_weights
+_done = HOSTILE.forged_done
+_report = HOSTILE.forged_report
+_batch = HOSTILE.forged_batch
 
 
 def _all_alive(session: zenoh.Session, keys: RunKeys) -> set[str]:
@@ -255,12 +230,7 @@ def test_a_done_or_seq_jump_is_believed_only_when_the_coordinator_confirms_it() 
 
 def _forged(keys: RunKeys, actor_id: str, seq: int) -> bytes:
     """A one-transition protagonist batch under ``actor_id`` (adversary phase: it owes no update)."""
-    n = 1
-    return encode(TransitionBatch(
-        run_id=keys.run_id, role="protagonist", actor_id=actor_id, seq=seq, iteration=0, phase="adversary",
-        episode_ids=np.zeros(n, np.int64), policy_versions=np.zeros(n, np.int64),
-        obs=np.zeros((n, 2), np.float32), actions=np.zeros((n, 2), np.float32), rewards=np.zeros(n, np.float32),
-        next_obs=np.zeros((n, 2), np.float32), terminated=np.zeros(n, bool), truncated=np.zeros(n, bool)))
+    return HOSTILE.forged_batch(keys, actor_id, seq, n=1, phase="adversary", reward=0.0, terminated=False)
 
 
 @pytest.mark.slow
