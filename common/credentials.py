@@ -35,7 +35,8 @@ import stat
 from pathlib import Path
 from typing import Any, Final
 
-from common.keys import ROLES, RunKeys
+from common.keys import RunKeys
+from common.roles import ROLES, learner_service
 
 PRINCIPALS: Final = ("coordinator", "learner_protagonist", "learner_adversary", "actor", "observer",
                      "hardware_actor", "robot", "operator")
@@ -130,7 +131,7 @@ def permissions(run_id: str) -> dict[str, dict[str, list[str]]]:
     """
     k = RunKeys(run_id)
     status_any = k.status_sub()
-    learners = {f"learner_{r}": r for r in ROLES}
+    learners = {learner_service(r): r for r in ROLES}
     out: dict[str, dict[str, list[str]]] = {
         "coordinator": {
             "publish": [k.phase],

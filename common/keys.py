@@ -37,11 +37,10 @@ from __future__ import annotations
 import re
 from typing import Final, TypeGuard
 
+from common.roles import ROLES
+
 ROOT: Final = "arl"
 """The first chunk of every key of this system."""
-
-ROLES: Final = ("adversary", "protagonist")
-"""The two agents; each has its own transitions, weights and value keys."""
 
 ROBOT_CHANNELS: Final = ("state", "command", "driver_status", "reset", "confirm")
 """The keys of one robot (docs/robot.md)."""

@@ -46,19 +46,14 @@ from typing import Any, ClassVar, Final, Literal, TypeAlias, TypeVar
 import msgpack
 import numpy as np
 
-from common.keys import ROLES, is_valid_id
+from common.keys import is_valid_id
+from common.roles import PHASES, ROLES, TRAINING_PHASES, Phase, Role
 
 SCHEMA_VERSION: Final = 5
 """The wire schema version. Any change to the wire format (a field added, removed, renamed, retyped or
 given a new meaning) bumps it; a decoder accepts only :data:`SUPPORTED_SCHEMAS`."""
 
 SUPPORTED_SCHEMAS: Final = frozenset({SCHEMA_VERSION})
-
-PHASES: Final = ("adversary", "protagonist", "evaluation", "done")
-"""The phase clock: which agent learns now; ``"evaluation"`` while the protagonist is evaluated (nobody
-learns); ``"done"`` once the last iteration has finished."""
-
-TRAINING_PHASES: Final = ("adversary", "protagonist")
 
 ACTOR_KINDS: Final = ("sim", "hardware")
 """Provenance of transitions and episodes (schema 5): a simulated env, or a robot (docs/robot.md)."""
@@ -85,9 +80,7 @@ DROP_REASONS: Final = (
 )
 """Every reason :func:`decode` gives; services may count their own reasons (e.g. ``"stale"``) alongside."""
 
-Role: TypeAlias = Literal["adversary", "protagonist"]
 ActorKind: TypeAlias = Literal["sim", "hardware"]
-Phase: TypeAlias = Literal["adversary", "protagonist", "evaluation", "done"]
 Net: TypeAlias = Literal["policy", "value"]
 Scalar: TypeAlias = bool | int | float | str
 StartRepr: TypeAlias = str | int | tuple[float, ...]

@@ -110,6 +110,8 @@ services:
       - *credentials
       - runs:/app/runs
 
+  # Which learners a run has is common/roles.py (learners_for): the adversary's only with arl.adversary: sac.
+  # In a run without it (random or no adversary) this container gets no data and leaves when the run is done.
   learner_adversary:
     <<: [*service, *learner-image]
     command: >-

@@ -29,6 +29,7 @@ from common.config import to_dict
 from common.credentials import make_credentials
 from common.keys import RunKeys
 from common.messages import RunShape, Status, decode_as
+from common.roles import learner_service, learners_for
 from common.service_config import ServiceRunConfig, load_service_config
 from common.zenoh_session import endpoint, open_session
 from services.progress import RunProgress, summary_table
@@ -169,10 +170,9 @@ def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: st
         if not _wait_port(port, 15.0):
             raise RuntimeError(f"the Zenoh router did not come up on {ep}; see {logs / 'router.log'}")
         common_args = ["--config", str(resolved), "--connect", ep, "--run-dir", str(run_dir)]
-        learners = ["protagonist"] + (["adversary"] if cfg.arl.adversary == "sac" else [])
-        for role in learners:
-            children.append(_start(f"learner_{role}", f"services.learner_{role}",
-                                   [*common_args, "--id", f"learner_{role}"], logs))
+        for role in learners_for(cfg):
+            name = learner_service(role)
+            children.append(_start(name, f"services.{name}", [*common_args, "--id", name], logs))
         children.append(_start("coordinator", "services.coordinator", [*common_args, "--id", "coordinator"], logs))
         for i in range(svc.actors):
             children.append(_start(f"actor-{i}", "services.actor", [*common_args, "--id", f"actor-{i}"], logs))

@@ -29,15 +29,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Final, Protocol
+from typing import Any, Protocol
 
 import gymnasium as gym
 import numpy as np
 
 from common.envs.starts import CURRENT, TRAIN, horizon
-
-ADVERSARY: Final = "adversary"
-PROTAGONIST: Final = "protagonist"
+from common.roles import ADVERSARY, PROTAGONIST
 
 Policy = Callable[[np.ndarray], np.ndarray]
 """Maps one observation to one action in ``[-1, 1]^act_dim``."""

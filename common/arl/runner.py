@@ -43,6 +43,7 @@ from common.checkpoint_set import write_set
 from common.config import ConfigError, to_dict
 from common.envs.factory import make_env
 from common.envs.starts import horizon
+from common.roles import learners_for
 from common.sac.agent import SACAgent, set_torch_threads
 
 
@@ -94,7 +95,7 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
     rng = np.random.default_rng(cfg.seed)
     protagonist = RoleLearner(obs_dim, act_dim, cfg.protagonist, seed=cfg.seed)
     learners = {PROTAGONIST: protagonist}
-    if arl.adversary == "sac":
+    if ADVERSARY in learners_for(cfg):
         learners[ADVERSARY] = RoleLearner(obs_dim, act_dim, cfg.adversary, seed=cfg.seed + 1,
                                           relabel=lambda batch: relabel_adversary(batch, protagonist.agent.vf))
     clock = PhaseClock(arl.adversary_episodes, arl.protagonist_episodes, arl.iterations)

@@ -8,12 +8,9 @@ are skipped. The clock is plain data: the coordinator persists it and restores i
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Final, Literal
 
-ADVERSARY: Final = "adversary"
-PROTAGONIST: Final = "protagonist"
-DONE: Final = "done"
-Phase = Literal["adversary", "protagonist", "done"]
+from common.roles import ADVERSARY, DONE, PROTAGONIST
+from common.roles import ClockPhase as Phase
 
 
 @dataclass

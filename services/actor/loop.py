@@ -49,6 +49,7 @@ from common.messages import (
     seq_start,
 )
 from common.robot_protocol import HardwareUnavailableError
+from common.roles import adversary_acts, learner_service, learners_for
 from common.sac.numpy_policy import NumpyPolicy
 from common.service_config import run_shape
 from common.zenoh_session import open_session
@@ -243,8 +244,7 @@ def run(args: ServiceArgs) -> int:
     if args.extra.get("robot") is not None:
         shared.hardware_eval_episodes = svc.robot.eval_episodes
     secret = secrets.token_urlsafe(32)  # binds this actor id at the coordinator: only it gets its ticket ids
-    learning_adversary = cfg.arl.adversary == "sac"
-    roles_needed = [PROTAGONIST] + ([ADVERSARY] if learning_adversary else [])
+    roles_needed = learners_for(cfg)  # the roles whose weights it waits for, and whose transitions it sends
     started = time.time()
     # A hardware actor (``--robot ID``, docs/robot.md): one env on the robot, behind the safety layer.
     robot_id: str | None = args.extra.get("robot")
@@ -344,7 +344,7 @@ def run(args: ServiceArgs) -> int:
             if msg is None:
                 return
             role = msg.service.removeprefix("learner_")  # ids are checked by the decoder
-            if (role not in roles_needed or msg.service != f"learner_{role}"
+            if (role not in roles_needed or msg.service != learner_service(role)
                     or str(sample.key_expr) != keys.status(msg.service, msg.process_id)):
                 shared.drops.add("wrong_key")
                 return
@@ -352,7 +352,7 @@ def run(args: ServiceArgs) -> int:
 
         session.declare_subscriber(keys.phase, on_phase)
         for role in roles_needed:
-            session.declare_subscriber(keys.status_sub(f"learner_{role}"), on_learner_status)
+            session.declare_subscriber(keys.status_sub(learner_service(role)), on_learner_status)
         session.declare_subscriber(keys.weights_sub(), on_weights)
         session.declare_queryable(keys.status(SERVICE, actor_id), on_status_query)
         publishers = {role: session.declare_publisher(keys.transitions(role, actor_id),
@@ -514,7 +514,7 @@ def run(args: ServiceArgs) -> int:
                     shared.eval_episodes += 1
 
             protagonist = acting(PROTAGONIST)
-            adversary = acting(ADVERSARY) if cfg.arl.adversary != "none" and robot_id is None else None
+            adversary = acting(ADVERSARY) if adversary_acts(cfg) and robot_id is None else None
             if adversary is not None:
                 adversary = explore(adversary, act_dim, cfg.arl.adversary_epsilon, rng)
             try:

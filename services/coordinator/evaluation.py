@@ -15,9 +15,7 @@ from typing import Any
 
 from common.arl.evaluate import start_result, summarize
 from common.messages import EpisodeReport
-
-EVALUATION = "evaluation"
-"""The phase announced while a round runs."""
+from common.roles import EVALUATION
 
 
 @dataclass

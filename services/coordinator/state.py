@@ -40,9 +40,10 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from common.arl.schedule import ADVERSARY, PROTAGONIST, PhaseClock
+from common.arl.schedule import PhaseClock
 from common.keys import RunKeys
 from common.messages import ACTOR_KINDS, DropCounter, EpisodeReport, Phase, PhaseAnnouncement, Status, Tickets, Weights
+from common.roles import ADVERSARY, PROTAGONIST, learner_service, learners_for
 from common.service_config import ServiceRunConfig
 from services.coordinator.evaluation import EVALUATION, EvalRound
 
@@ -57,11 +58,6 @@ FRESH_STATUS_S = 1.0
 """A learner whose last status is older than this (or ten status periods) is not known to be caught up."""
 MAX_LEASE_STEP_S = 1.0
 """Most lease time one tick adds: a coordinator that was itself frozen saw nobody, so blames nobody."""
-
-
-def learners_of(cfg: ServiceRunConfig) -> list[str]:
-    """The learner services of a run."""
-    return ["learner_protagonist"] + (["learner_adversary"] if cfg.arl.adversary == "sac" else [])
 
 
 @dataclass
@@ -107,7 +103,7 @@ class CoordinatorState:
         self.process_id = process_id
         self.info = dict(info or {})
         self.new_ticket_id = ticket_id or (lambda: secrets.randbits(62))
-        self.learners = learners_of(cfg)
+        self.learners = [learner_service(role) for role in learners_for(cfg)]  # the learner services
         arl = cfg.arl
         # --- the clock, counts and tickets (persisted) ---------------------------------------------------
         self.clock = PhaseClock(arl.adversary_episodes, arl.protagonist_episodes, arl.iterations)
@@ -461,8 +457,8 @@ class CoordinatorState:
 
     def status(self, now: float) -> Status:
         clock = self.clock
-        p = self.learner_status.get("learner_protagonist")
-        a = self.learner_status.get("learner_adversary")
+        p = self.learner_status.get(learner_service(PROTAGONIST))
+        a = self.learner_status.get(learner_service(ADVERSARY))
         last = self.last_eval
         return Status(
             run_id=self.svc.run_id, service=SERVICE, process_id=self.process_id, time=now,
@@ -535,7 +531,7 @@ class CoordinatorState:
         for name in self.learners:
             st = self.learner_status[name]
             done_steps += _counter(st, "ingested") - _counter(st, "backlog")
-        if "learner_adversary" not in self.learners:  # a random adversary's steps are not sent anywhere
+        if learner_service(ADVERSARY) not in self.learners:  # a random adversary's steps are not sent anywhere
             done_steps += self.totals["adversary_decisions"]  # an actor's credit counts policy decisions
         pool = int(done_steps) + svc.max_lag_steps + self.written_off - self.credits_dead - sum(credits.values())
         if not holders:
@@ -640,9 +636,9 @@ class CoordinatorState:
 
     def _handed_over(self) -> bool:
         """The protagonist learner owes nothing and the coordinator holds the version it reports."""
-        st = self.learner_status.get("learner_protagonist")
+        st = self.learner_status.get(learner_service(PROTAGONIST))
         if st is None:
-            return not self.live.get("learner_protagonist")  # gone: what we hold is final
+            return not self.live.get(learner_service(PROTAGONIST))  # gone: what we hold is final
         return (st.time > self.opened_at and _counter(st, "backlog") < 1
                 and self.versions()["protagonist"] >= _counter(st, "version"))
 
@@ -716,4 +712,4 @@ class CoordinatorState:
         return out
 
 
-__all__ = ["EXIT_TIMEOUT_S", "HANDOVER_TIMEOUT_S", "CoordinatorState", "Decisions", "learners_of"]
+__all__ = ["EXIT_TIMEOUT_S", "HANDOVER_TIMEOUT_S", "CoordinatorState", "Decisions"]

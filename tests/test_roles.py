@@ -1,0 +1,53 @@
+"""Roles, phases and who runs: written once (common/roles.py), and the launcher, coordinator and actor agree."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+from common.roles import ADVERSARY, PROTAGONIST, adversary_acts, learner_service, learners_for
+from common.service_config import ServiceRunConfig, load_service_config
+
+ROOT = Path(__file__).resolve().parents[1]
+SMOKE = ROOT / "configs" / "smoke.yaml"
+DEFINED_ONCE = {"ROLES", "PHASES", "TRAINING_PHASES", "ADVERSARY", "PROTAGONIST", "EVALUATION", "DONE", "Phase", "Role"}
+
+
+@pytest.mark.parametrize(("overrides", "learners", "acts"), [
+    ([], (PROTAGONIST, ADVERSARY), True),
+    (["arl.adversary=random", "arl.adversary_episodes=0"], (PROTAGONIST,), True),
+    (["arl.adversary=none", "arl.adversary_horizon=0", "arl.adversary_episodes=0"], (PROTAGONIST,), False),
+])
+def test_who_runs_follows_the_adversary_setting(overrides: list[str], learners: tuple[str, ...], acts: bool) -> None:
+    from common.messages import DropCounter
+    from services.coordinator.state import CoordinatorState
+
+    cfg: ServiceRunConfig = load_service_config(SMOKE, overrides)
+    assert learners_for(cfg) == learners
+    assert adversary_acts(cfg) is acts
+    core = CoordinatorState(cfg, DropCounter(), lambda: [])
+    assert core.learners == [learner_service(r) for r in learners]  # whose status the coordinator waits for
+
+
+def test_the_launcher_starts_the_learners_of_learners_for() -> None:
+    """launch.py names no role itself: the learners it starts are learners_for's (read from its source)."""
+    source = (ROOT / "services" / "launch.py").read_text()
+    assert "learners_for(cfg)" in source and "\"adversary\"" not in source and "arl.adversary ==" not in source
+
+
+def test_roles_and_phases_are_assigned_in_common_roles_only() -> None:
+    """No other module assigns the names common/roles.py defines (an import is not an assignment)."""
+    found = []
+    for path in sorted([*(ROOT / "common").rglob("*.py"), *(ROOT / "services").rglob("*.py")]):
+        if path == ROOT / "common" / "roles.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            targets = (node.targets if isinstance(node, ast.Assign)
+                       else [node.target] if isinstance(node, ast.AnnAssign) else [])
+            for t in targets:
+                if isinstance(t, ast.Name) and t.id in DEFINED_ONCE:
+                    found.append(f"{path.relative_to(ROOT)}:{node.lineno}: {t.id}")
+    assert not found, found
+
