@@ -1,8 +1,10 @@
 """One role's learner: its SAC agent and replay buffer, trained at a fixed number of updates per transition.
 
-The reference runner keeps one per role, and the learner services will too. ``updates_per_step`` is a
-setting, not an accident: each transition stored while the role is learning owes that many gradient
-steps (fractions carry over), and they are taken as soon as the buffer holds ``learning_starts``.
+``arl train`` keeps one per role, and so does each learner service (:class:`services.learner_core.LearnerCore`
+holds one): the owed-update rule is written here only. ``updates_per_step`` is a setting, not an
+accident: each transition stored while the role is learning owes that many gradient steps (fractions
+carry over) once the buffer holds ``learning_starts`` transitions, itself included -- the transition that
+makes the buffer hold ``learning_starts`` is the first that owes.
 """
 
 from __future__ import annotations
@@ -11,9 +13,15 @@ from collections.abc import Callable
 
 import numpy as np
 
+from common.roles import PROTAGONIST
 from common.sac.agent import SACAgent
 from common.sac.config import SACConfig
 from common.sac.replay import Batch, ReplayBuffer
+
+
+def role_seed(seed: int, role: str) -> int:
+    """The seed of a role's agent and buffer: the run's seed for the protagonist, one above for the adversary."""
+    return seed + (0 if role == PROTAGONIST else 1)
 
 
 class RoleLearner:
@@ -29,19 +37,37 @@ class RoleLearner:
         self.owed = 0.0
         self.last_losses: dict[str, float] = {}
 
-    def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray,
-            terminated: bool, truncated: bool, learn: bool) -> int:
-        """Store one transition; when ``learn``, take the gradient steps it owes. Returns steps taken."""
-        self.buffer.add(obs, action, reward, next_obs, terminated, truncated)
-        if not learn or len(self.buffer) < self.cfg.learning_starts:
-            return 0
-        self.owed += self.cfg.updates_per_step
-        done = int(self.owed)
-        if done:  # one call: the batches of all owed updates sampled (and relabelled) at once
+    def _owe(self, n: int) -> int:
+        """The rule: of ``n`` transitions just stored, those stored with the buffer holding ``learning_starts``
+        (counting themselves) owe ``updates_per_step`` each. Returns how many owe."""
+        learnable = min(n, max(0, len(self.buffer) - self.cfg.learning_starts + 1))
+        self.owed += learnable * self.cfg.updates_per_step
+        return learnable
+
+    def store(self, obs: np.ndarray, actions: np.ndarray, rewards: np.ndarray, next_obs: np.ndarray,
+              terminated: np.ndarray, truncated: np.ndarray, learn: bool) -> int:
+        """Store a batch of rows; when ``learn`` (collected in this role's phase) they owe updates by the
+        rule. Returns how many owe."""
+        self.buffer.add_batch(obs, actions, rewards, next_obs, terminated, truncated)
+        return self._owe(len(rewards)) if learn else 0
+
+    def pay(self, most: int | None = None) -> int:
+        """Take the owed gradient steps (at most ``most``) in one call: their batches sampled (and
+        relabelled) at once. Returns the steps taken."""
+        done = int(self.owed) if most is None else min(int(self.owed), most)
+        if done:
             self.owed -= done
             batch = self.buffer.sample(done * self.cfg.batch_size)
             if self.relabel is not None:
                 batch = self.relabel(batch)
             self.last_losses = self.agent.update(batch, n_updates=done)
-        self.updates += done
+            self.updates += done
         return done
+
+    def add(self, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray,
+            terminated: bool, truncated: bool, learn: bool) -> int:
+        """Store one transition; when ``learn``, take the gradient steps it owes. Returns steps taken."""
+        self.buffer.add(obs, action, reward, next_obs, terminated, truncated)
+        if not learn or not self._owe(1):
+            return 0
+        return self.pay()

@@ -33,7 +33,7 @@ from common.arl.episode import (
 )
 from common.arl.evaluate import evaluate, write_figures
 from common.arl.instruments import cell_graph, evaluation_instruments, rounded, starts_as_states
-from common.arl.learner import RoleLearner
+from common.arl.learner import RoleLearner, role_seed
 from common.arl.relabel import relabel_adversary
 from common.arl.run_config import EvalConfig, RunConfig, load_run_config
 
@@ -93,10 +93,10 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
     rng = np.random.default_rng(cfg.seed)
-    protagonist = RoleLearner(obs_dim, act_dim, cfg.protagonist, seed=cfg.seed)
+    protagonist = RoleLearner(obs_dim, act_dim, cfg.protagonist, seed=role_seed(cfg.seed, PROTAGONIST))
     learners = {PROTAGONIST: protagonist}
     if ADVERSARY in learners_for(cfg):
-        learners[ADVERSARY] = RoleLearner(obs_dim, act_dim, cfg.adversary, seed=cfg.seed + 1,
+        learners[ADVERSARY] = RoleLearner(obs_dim, act_dim, cfg.adversary, seed=role_seed(cfg.seed, ADVERSARY),
                                           relabel=lambda batch: relabel_adversary(batch, protagonist.agent.vf))
     clock = PhaseClock(arl.adversary_episodes, arl.protagonist_episodes, arl.iterations)
 
