@@ -9,6 +9,7 @@ import argparse
 import contextlib
 import ctypes
 import json
+import logging
 import os
 import signal
 import sys
@@ -187,10 +188,25 @@ class Rate:
         return (c1 - c0) / (t1 - t0) if t1 > t0 else 0.0
 
 
+LOG_DATEFMT = "%H:%M:%S"
+
+
+def service_logger(service: str, process_id: str, fmt: str | None = None) -> logging.Logger:
+    """The process's logger (stdlib :mod:`logging`, ``arl.<service>``): one line a record on stdout, written
+    at once, ``HH:MM:SS <process_id>: text`` unless ``fmt`` says otherwise (``arl run`` sends a service's
+    stdout to ``RUN_DIR/logs/<id>.log``; tests read those lines). Calling it again replaces the handler."""
+    logger = logging.getLogger(f"arl.{service}")
+    logger.setLevel(logging.INFO)
+    logger.propagate = False
+    for old in list(logger.handlers):
+        logger.removeHandler(old)
+    handler = logging.StreamHandler(sys.stdout)  # flushed after every record
+    handler.setFormatter(logging.Formatter(fmt or f"%(asctime)s {process_id.replace('%', '%%')}: %(message)s",
+                                           LOG_DATEFMT))
+    logger.addHandler(handler)
+    return logger
+
+
 def log(service: str, process_id: str) -> Callable[[str], None]:
-    """A printer for a service's log lines (``arl run`` sends them to ``RUN_DIR/logs/<id>.log``)."""
-
-    def emit(text: str) -> None:
-        print(f"{time.strftime('%H:%M:%S')} {process_id}: {text}", flush=True)
-
-    return emit
+    """The info level of :func:`service_logger`: what a service's loop calls ``say``."""
+    return service_logger(service, process_id).info

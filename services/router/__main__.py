@@ -28,7 +28,7 @@ import zenoh
 from common.keys import RunKeys
 from common.messages import DropCounter, PhaseAnnouncement, RunShape, decode_or_drop
 from common.zenoh_session import ZenohConfig, open_session
-from services.runtime import exit_on_setup_error, stop_event
+from services.runtime import exit_on_setup_error, service_logger, stop_event
 
 TICK_S = 0.1
 LEAVE_TIMEOUT_S = 10.0
@@ -142,16 +142,17 @@ def main() -> int:
     zc = ZenohConfig(mode="router", connect=[], listen=args.listen, config_file=args.zenoh_config,
                      overrides=overrides)
     with open_session(zc) as session:
-        print(f"router listening on {', '.join(args.listen)}", flush=True)
-        print(f"router: {security}", flush=True)
+        say = service_logger("router", "router", fmt="%(message)s").info  # its lines as they always were
+        say(f"router listening on {', '.join(args.listen)}")
+        say(f"router: {security}")
         if watch is None:
             stop.wait()
             return 0
         session.declare_subscriber(watch.keys.phase, watch.on_phase)
         session.liveliness().declare_subscriber(watch.keys.alive_sub(), watch.on_alive, history=True)
-        print(f"router: waiting for run {watch.keys.run_id!r} to finish", flush=True)
+        say(f"router: waiting for run {watch.keys.run_id!r} to finish")
         why = wait_until_done(watch, stop)
-        print(f"router: {why}; closing", flush=True)
+        say(f"router: {why}; closing")
     return 0
 
 
