@@ -1,4 +1,4 @@
-"""The linters are part of the test suite: ruff on the whole tree, mypy on common/."""
+"""The linters are part of the test suite: ruff on the whole tree, mypy on common/ and services/."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ def test_ruff_is_clean():
     assert out.returncode == 0, out.stdout + out.stderr
 
 
-def test_mypy_is_clean_on_common():
+def test_mypy_is_clean_on_common_and_services():
     out = _run("mypy")
     assert out.returncode == 0, out.stdout + out.stderr
 

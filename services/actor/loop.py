@@ -244,7 +244,7 @@ def run(args: ServiceArgs) -> int:
     if args.extra.get("robot") is not None:
         shared.hardware_eval_episodes = svc.robot.eval_episodes
     secret = secrets.token_urlsafe(32)  # binds this actor id at the coordinator: only it gets its ticket ids
-    roles_needed = learners_for(cfg)  # the roles whose weights it waits for, and whose transitions it sends
+    roles_needed: list[str] = list(learners_for(cfg))  # whose weights it waits for, whose transitions it sends
     started = time.time()
     # A hardware actor (``--robot ID``, docs/robot.md): one env on the robot, behind the safety layer.
     robot_id: str | None = args.extra.get("robot")
