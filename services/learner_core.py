@@ -98,7 +98,8 @@ class Turn:
     """To publish: the policy on ``weights/<role>``, the protagonist's ``V_P`` on ``value/protagonist``."""
     checkpoint: bool = False
     """Write a checkpoint set now (:func:`save_set`)."""
-    status: Status | None = None
+    status: bool = False
+    """Publish the status (:meth:`LearnerCore.status`, taken after the checkpoint: its ``durable`` is the new set's)."""
     finished: bool = False
     """The learner's work is over: write the last set (:meth:`LearnerCore.stop`) and leave."""
 
@@ -235,7 +236,7 @@ class LearnerCore:
         return self.learner.owed < 1.0
 
     def work(self, now: float, queued: int) -> Turn:
-        """One turn after an ingest: pay a few owed updates, then what is due (``queued``: batches waiting)."""
+        """One turn after an ingest: pay a few owed updates, then what is due (``queued``: messages waiting)."""
         turn = Turn()
         c, svc = self.counters, self.svc
         self._adopt_value()
@@ -260,16 +261,16 @@ class LearnerCore:
         if now >= self.next_status:
             self.next_status = now + svc.status_every_s
             self.rates = {"updates": self._update_rate(now, c.updates), "ingest": self._ingest_rate(now, c.ingested)}
-            turn.status = self.status(now, queued)
+            turn.status = True
         turn.finished = (phase is not None and phase.phase == DONE and self.idle() and queued == 0
                          and now - self.last_ingest > DRAIN_S)
         return turn
 
-    def stop(self, now: float, queued: int) -> Turn:
+    def stop(self) -> Turn:
         """The loop ends (done, or a signal): the last checkpoint set and status, and a summary line."""
         c = self.counters
         return Turn(logs=[f"stopping: {c.ingested} transitions ingested, {c.updates} updates, version {c.version}, "
-                          f"dropped {self.drops.snapshot()}"], checkpoint=True, status=self.status(now, queued))
+                          f"dropped {self.drops.snapshot()}"], checkpoint=True, status=True)
 
     def status(self, now: float, queued: int) -> Status:
         """The status (answered to queries at any moment, before the first turn too)."""

@@ -92,8 +92,8 @@ def run(args: ServiceArgs, role: str) -> int:
                 (weights_pub if w.net == "policy" else value_pub).put(encode(w, shape.limits))
             if turn.checkpoint:
                 save_set(core, ckpt_dir, time.time())
-            if turn.status is not None:
-                status_pub.put(encode(turn.status, shape.limits))
+            if turn.status:
+                status_pub.put(encode(core.status(time.time(), inbox.qsize()), shape.limits))
             for text in turn.logs:
                 say(text)
 
@@ -125,12 +125,10 @@ def run(args: ServiceArgs, role: str) -> int:
                 for msg, data in ([(confirmed, b"")] if confirmed is not None else []) + taken:
                     hand(msg, data)  # a held announcement (done, a jump in seq) the coordinator confirmed, first
                 turn = core.work(time.time(), inbox.qsize())
-            carry_out(turn)  # outside the lock: it only reads the core (a status query need not wait for a set)
+            carry_out(turn)  # outside the lock: it only reads the core (a status query waits for no set)
             if turn.finished:
                 break
-        with lock:
-            turn = core.stop(time.time(), inbox.qsize())
-        carry_out(turn)
+        carry_out(core.stop())
         time.sleep(svc.linger_s)  # a closing session drops what is still queued: let it go out first
         token.undeclare()
     return 0

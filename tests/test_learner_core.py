@@ -182,5 +182,5 @@ def test_the_work_is_over_once_done_nothing_is_owed_or_queued_and_no_batch_came_
     assert not core.work(T0 + 0.1, 0).finished  # still within DRAIN_S of the last batch
     assert not core.work(T0 + DRAIN_S + 0.1, 1).finished  # a batch is queued
     assert core.work(T0 + DRAIN_S + 0.2, 0).finished and core.idle()
-    last = core.stop(T0 + 3, 0)
-    assert last.checkpoint and last.status is not None and last.logs[0].startswith("stopping: 4 transitions ingested")
+    last = core.stop()
+    assert last.checkpoint and last.status and last.logs[0].startswith("stopping: 4 transitions ingested")
