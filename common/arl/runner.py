@@ -43,7 +43,7 @@ from common.checkpoint_set import write_set
 from common.config import ConfigError, to_dict
 from common.envs.factory import make_env
 from common.envs.starts import horizon
-from common.roles import learners_for
+from common.roles import adversary_acts, learners_for
 from common.sac.agent import SACAgent, set_torch_threads
 
 
@@ -110,13 +110,13 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
         return protagonist.agent.act(obs, deterministic=False)
 
     adversary: Policy | None = None
-    if arl.adversary == "sac":
+    if ADVERSARY in learners:
         adversary_agent = learners[ADVERSARY].agent
 
         def adversary_act(obs: np.ndarray) -> np.ndarray:
             return adversary_agent.act(obs, deterministic=False)
         adversary = explore(adversary_act, act_dim, arl.adversary_epsilon, rng)
-    elif arl.adversary == "random":
+    elif adversary_acts(cfg):  # it acts and learns nothing: the random adversary (the RA baseline)
         adversary = random_policy(act_dim, rng)
 
     def value(obs: np.ndarray) -> float:
