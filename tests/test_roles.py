@@ -51,3 +51,24 @@ def test_roles_and_phases_are_assigned_in_common_roles_only() -> None:
                     found.append(f"{path.relative_to(ROOT)}:{node.lineno}: {t.id}")
     assert not found, found
 
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("overrides", [
+    ("arl.adversary=random", "arl.adversary_episodes=0"),
+    ("arl.adversary=none", "arl.adversary_horizon=0", "arl.adversary_episodes=0"),
+], ids=["random", "none"])
+def test_a_run_without_a_learning_adversary_has_no_adversary_learner_and_completes(tmp_path: Path,
+                                                                                  overrides: tuple[str, ...]) -> None:
+    """``arl run`` starts the learners of learners_for, the coordinator waits for those alone, and the actors
+    send only the protagonist's transitions: the run completes with exact counts."""
+    from tests.test_service import arl_run, check_complete_run, learner_counters, metrics, transitions_sent
+
+    proc = arl_run(tmp_path, *overrides)
+    check_complete_run(tmp_path, proc)
+    assert sorted(p.stem for p in (tmp_path / "logs").glob("learner_*.log")) == ["learner_protagonist"]
+    assert not (tmp_path / "checkpoints" / ADVERSARY).exists()
+    assert learner_counters(tmp_path, PROTAGONIST)["ingested"] == transitions_sent(tmp_path)
+    episodes = [m for m in metrics(tmp_path) if m["kind"] == "episode" and m["counted"]]
+    adversary_steps = sum(m["adversary_steps"] for m in episodes)
+    assert (adversary_steps > 0) == ("arl.adversary=random" in overrides), adversary_steps

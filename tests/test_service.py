@@ -25,6 +25,7 @@ import zenoh
 from common.checkpoint_set import CheckpointSet, latest_set
 from common.keys import RunKeys
 from common.messages import Status
+from common.roles import learners_for
 from common.service_config import load_service_config
 from common.zenoh_session import loopback_client_config, open_session
 from services.launch import query_status
@@ -106,7 +107,7 @@ def check_complete_run(out: Path, proc: subprocess.CompletedProcess[str], ticket
     assert counted == expected  # exact, per phase: no episode lost, none counted twice
     if tickets:  # no episode runs past its phase's quota, so every episode received was counted
         assert summary["episodes"]["uncounted"] == 0 and summary["episodes"]["received"] == sum(expected.values())
-    for role in ("protagonist", "adversary"):
+    for role in learners_for(load_service_config(out / "config.yaml", [])):  # the learners the run has
         for name in ("agent.npz", "replay.npz", "learner.json"):
             assert current_checkpoint(out, role).has(name)
         if lossless:
