@@ -33,7 +33,7 @@ from common.arl.episode import (
 )
 from common.arl.evaluate import evaluate, write_figures
 from common.arl.instruments import cell_graph, evaluation_instruments, rounded, starts_as_states
-from common.arl.learner import RoleLearner
+from common.arl.learner import RoleLearner, role_seed
 from common.arl.relabel import relabel_adversary
 from common.arl.run_config import EvalConfig, RunConfig, load_run_config
 
@@ -43,6 +43,7 @@ from common.checkpoint_set import write_set
 from common.config import ConfigError, to_dict
 from common.envs.factory import make_env
 from common.envs.starts import horizon
+from common.roles import adversary_acts, learners_for
 from common.sac.agent import SACAgent, set_torch_threads
 
 
@@ -92,10 +93,10 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
     rng = np.random.default_rng(cfg.seed)
-    protagonist = RoleLearner(obs_dim, act_dim, cfg.protagonist, seed=cfg.seed)
+    protagonist = RoleLearner(obs_dim, act_dim, cfg.protagonist, seed=role_seed(cfg.seed, PROTAGONIST))
     learners = {PROTAGONIST: protagonist}
-    if arl.adversary == "sac":
-        learners[ADVERSARY] = RoleLearner(obs_dim, act_dim, cfg.adversary, seed=cfg.seed + 1,
+    if ADVERSARY in learners_for(cfg):
+        learners[ADVERSARY] = RoleLearner(obs_dim, act_dim, cfg.adversary, seed=role_seed(cfg.seed, ADVERSARY),
                                           relabel=lambda batch: relabel_adversary(batch, protagonist.agent.vf))
     clock = PhaseClock(arl.adversary_episodes, arl.protagonist_episodes, arl.iterations)
 
@@ -109,13 +110,13 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
         return protagonist.agent.act(obs, deterministic=False)
 
     adversary: Policy | None = None
-    if arl.adversary == "sac":
+    if ADVERSARY in learners:
         adversary_agent = learners[ADVERSARY].agent
 
         def adversary_act(obs: np.ndarray) -> np.ndarray:
             return adversary_agent.act(obs, deterministic=False)
         adversary = explore(adversary_act, act_dim, arl.adversary_epsilon, rng)
-    elif arl.adversary == "random":
+    elif adversary_acts(cfg):  # it acts and learns nothing: the random adversary (the RA baseline)
         adversary = random_policy(act_dim, rng)
 
     def value(obs: np.ndarray) -> float:
