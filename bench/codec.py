@@ -13,12 +13,20 @@ process on the same bytes.
    damaged the same way, decoded by both: the same drop reason, or equal messages; and every valid
    message encodes to the same bytes. A disagreement is printed with its bytes and counted.
 
+3. **msgspec** (``--msgspec``: ``bench/codec_msgspec.py``, which needs msgspec, no dependency of the project): the
+   alternative the declarations were measured against. Structs for four kinds with the constraints
+   msgspec can express, decoding today's bytes straight (``direct``: without this protocol's limits on
+   string, array and map lengths and on the total item count, which msgspec does not have) and through the
+   bounded reader first (``bounded``: ``common.codec.unpack``, then ``msgspec.convert``); either checks
+   less than the codec (names, NaN in scalars, the provenance and explicit-start rules): a lower bound.
+
 The last line is ``codec: decode X.XXx, encode Y.YYx of the baseline (geometric mean), N disagreements``.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import subprocess
 import sys
@@ -183,7 +191,7 @@ def _outcome(fn: Callable[[], Any]) -> tuple[str, Any]:
 def _same_message(a: Any, b: Any) -> bool:
     if type(a).__name__ != type(b).__name__:
         return False
-    for name in a.__dataclass_fields__:
+    for name in (f.name for f in dataclasses.fields(a)):
         x, y = getattr(a, name), getattr(b, name)
         if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
             if not (isinstance(x, np.ndarray) and isinstance(y, np.ndarray) and x.dtype == y.dtype
@@ -250,9 +258,48 @@ def agree(base: types.ModuleType, base_robot: types.ModuleType, cases: int, seed
             elif ob[0] == "ok" and (not _same_message(ob[1], ot[1])
                                     or base_robot.encode_robot(ob[1]) != today_robot.encode_robot(ot[1])):
                 report("robot message", data, ob, ot)
+    enc_bad, enc_outcomes = agree_encode(base, fuzzer, cases // 4)
+    bad += enc_bad
+    print(f"encode agreement: {cases // 4} cases, {enc_bad} disagreements; outcomes {enc_outcomes}")
     top = sorted(outcomes.items(), key=lambda kv: -kv[1])[:12]
     print(f"agreement: {cases} cases, {bad} disagreements; outcomes {dict(top)}")
     return bad
+
+
+def agree_encode(base: types.ModuleType, fuzzer: Any, cases: int) -> tuple[int, dict[str, int]]:
+    """Valid messages with one field (``faults``: two) replaced by a hostile value, encoded by both."""
+    from fuzz import hostile
+
+    rng = fuzzer.rng
+    bad = 0
+    outcomes: dict[str, int] = {}
+    for i in range(cases):
+        msg = fuzzer.messages[int(rng.integers(len(fuzzer.messages)))]
+        values = {f.name: getattr(msg, f.name) for f in dataclasses.fields(msg)}
+        for name in rng.choice(list(values), size=1 if i % 2 else 2, replace=False):
+            r = rng.random()
+            old = values[name]
+            if r < 0.5:
+                values[name] = hostile(rng)
+            elif isinstance(old, np.ndarray):
+                values[name] = [old.astype(np.float64), old[:-1], old.reshape(-1), old.astype(np.int8), old * 2][
+                    int(rng.integers(5))]
+            elif isinstance(old, (int, float)) and not isinstance(old, bool):
+                values[name] = [np.int64(old) if isinstance(old, int) else np.float32(old), -old - 1, math.nan,
+                                True, str(old)][int(rng.integers(5))]
+            else:
+                values[name] = hostile(rng)
+        cls_b, cls_t = getattr(base, type(msg).__name__), type(msg)
+        ob = _outcome(lambda v=values, k=cls_b: base.encode(k(**v)))  # type: ignore[misc]
+        ot = _outcome(lambda v=values, k=cls_t: today.encode(k(**v)))  # type: ignore[misc]
+        key = ot[1] if ot[0] == "drop" else ot[0]
+        outcomes[key] = outcomes.get(key, 0) + 1
+        if ob[0] != ot[0] or ob[1] != ot[1]:
+            bad += 1
+            if bad <= 10:
+                print(f"DISAGREE encode {type(msg).__name__}: baseline {ob}, today {ot}; "
+                      f"fields {[k for k in values if values[k] is not getattr(msg, k)]}")
+    return bad, dict(sorted(outcomes.items(), key=lambda kv: -kv[1])[:8])
 
 
 def _robot_hostile(rng: np.random.Generator) -> Any:
@@ -271,9 +318,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--agree", type=int, default=20000, help="differential cases (0: none)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--msgspec", action="store_true", help="also time msgspec's best case (needs msgspec)")
     args = ap.parse_args(argv)
     base, base_robot = load_baseline(args.baseline)
     enc, dec = speed(base, base_robot, args.repeats)
+    if args.msgspec:
+        from codec_msgspec import reference  # needs msgspec
+
+        reference(args.repeats)
     bad = agree(base, base_robot, args.agree, args.seed) if args.agree else 0
 
     def gmean(xs: list[float]) -> float:

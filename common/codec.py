@@ -385,6 +385,11 @@ class Field:
 
     early: ClassVar[bool] = False
     """Read (and normalised) before the fields that are not: maps, in schema 5's order of faults."""
+    early_norm: ClassVar[bool | None] = None
+    """Normalised early (``None``: as :attr:`early`)."""
+    sized: ClassVar[bool] = False
+    """A sender's value has its entries counted (``too_large`` past ``max_map_len``) in the early phase,
+    before it is normalised in field order."""
     name: str = "?"
     guard: str | None = None
     """A Python expression of ``{v}`` true when :meth:`read` and :meth:`norm` would return the value
@@ -771,6 +776,8 @@ class Array(Field):
 class Indices(Field):
     """At most ``max_batch`` integers >= 0 (a tuple in Python), as an int64 array on the wire."""
 
+    early_norm = True
+
     def read(self, v: Any, c: Context) -> tuple[int, ...]:
         lim = c.limits
         arr = read_array(v, self.name, ACCEPTED["int64"], lim)
@@ -897,7 +904,7 @@ class ScalarMap(Field):
     """A map of names to scalars (bool, int64, finite float, str). ``numbers``: int or float only;
     ``ints``: ints >= 0 only (counts)."""
 
-    early = True
+    early, early_norm, sized = True, False, True
 
     def __init__(self, key: str, *, numbers: bool = False, ints: bool = False) -> None:
         self.key, self.numbers, self.ints = key, numbers, ints
@@ -906,7 +913,6 @@ class ScalarMap(Field):
         return read_map(v, self.name)
 
     def norm(self, v: Any, c: Context) -> dict[str, Any]:
-        enc_len(v, self.name, c.limits)
         enc = enc_int if self.ints else enc_number if self.numbers else enc_scalar
         return {enc_str(k, self.key): enc(x, f"{self.name}.{k}") for k, x in v.items()}
 
@@ -960,13 +966,12 @@ class JsonMap(Field):
     """Free-form JSON-like data under name keys: nil, bool, int, finite float, str, lists, string-keyed
     maps, nested at most ``max_depth`` below the map itself."""
 
-    early = True
+    early, early_norm, sized = True, False, True
 
     def read(self, v: Any, c: Context) -> dict[str, Any]:
         return read_map(v, self.name)
 
     def norm(self, v: Any, c: Context) -> dict[str, Any]:
-        enc_len(v, self.name, c.limits)
         lim = c.limits
         return {enc_str(k, f"{self.name} key"): _enc_json_like(x, f"{self.name}.{k}", lim, lim.max_depth)
                 for k, x in v.items()}
@@ -1060,7 +1065,8 @@ def _layout(cls: type, schema: int, single_pass: bool) -> Layout:
         fields.append(rules[0].named(declared.name))
     kind = cls.KIND  # type: ignore[attr-defined]
     order = [f for f in fields if f.early] + [f for f in fields if not f.early]
-    env: dict[str, Any] = {"cls": cls, "isfinite": math.isfinite, "is_valid_id": is_valid_id}
+    norm_early = {f.name: f.early if f.early_norm is None else f.early_norm for f in fields}
+    env: dict[str, Any] = {"cls": cls, "isfinite": math.isfinite, "is_valid_id": is_valid_id, "enc_len": enc_len}
     staged: list[tuple[int, int, list[str]]] = []  # (stage, position, the lines that run the check)
     own: dict[str, list[str]] = {f.name: [] for f in fields}  # single pass: each field's checks
     for i, f in enumerate(fields):
@@ -1096,7 +1102,10 @@ def _layout(cls: type, schema: int, single_pass: bool) -> Layout:
                    *("    " + x for f in order for x in step(f, f"obj[{f.name!r}]", "r")),
                    "    msg = cls(**values)", *("    " + x for x in checks), "    return msg"],
         "normalise": ["def normalise(msg, c):", *("    " + x for x in head),
-                      *("    " + x for f in order for x in step(f, f"msg.{f.name}", "n")),
+                      *("    " + x for f in fields for x in (  # the early phase: early fields, sized ones' counts
+                          step(f, f"msg.{f.name}", "n") if norm_early[f.name]
+                          else [f"enc_len(msg.{f.name}, {f.name!r}, c.limits)"] if f.sized else [])),
+                      *("    " + x for f in fields if not norm_early[f.name] for x in step(f, f"msg.{f.name}", "n")),
                       *(f"    b_{f.name}(v_{f.name}, dims)" for f in arrays),
                       *("    " + x for x in checks), "    return values"],
         "wire": ["def wire(values):",
