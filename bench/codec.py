@@ -320,7 +320,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--msgspec", action="store_true", help="also time msgspec's best case (needs msgspec)")
     args = ap.parse_args(argv)
-    base, base_robot = load_baseline(args.baseline)
+    try:
+        base, base_robot = load_baseline(args.baseline)
+    except (OSError, subprocess.CalledProcessError) as exc:
+        print(f"codec: cannot read the baseline {args.baseline} from git (a shallow clone?): {exc}", file=sys.stderr)
+        return 2
     enc, dec = speed(base, base_robot, args.repeats)
     if args.msgspec:
         from codec_msgspec import reference  # needs msgspec
