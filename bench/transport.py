@@ -32,7 +32,7 @@ import zenoh
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from common.arl.episode import to_env_action  # noqa: E402
+from common.arl.episode import action_mapper  # noqa: E402
 from common.envs.factory import make_env  # noqa: E402
 from common.keys import RunKeys  # noqa: E402
 from common.messages import PhaseAnnouncement, Tickets, TransitionBatch, Weights, encode  # noqa: E402
@@ -65,6 +65,19 @@ def wait_status(session: zenoh.Session, keys: RunKeys, service: str, n: int, tim
         time.sleep(0.1)
 
 
+def cpu_seconds(pid: int) -> float:
+    """CPU seconds (user + system) used so far by process ``pid`` and its live child processes (Linux)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        total = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            for child in (task / "children").read_text().split():
+                total += cpu_seconds(int(child))
+    except (OSError, IndexError, ValueError):
+        return 0.0
+    return total
+
+
 def random_policy_arrays(obs_dim: int, act_dim: int, hidden: list[int], seed: int) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
     dims = [obs_dim, *hidden, 2 * act_dim]
@@ -78,12 +91,13 @@ def random_policy_arrays(obs_dim: int, act_dim: int, hidden: list[int], seed: in
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--config", default=str(ROOT / "configs" / "smoke.yaml"))
-    p.add_argument("--actors", type=int, default=2)
+    p.add_argument("--actors", default="2,4", help="actor counts the weight propagation is timed with")
     p.add_argument("--batches", type=int, default=None, help="default 2000 (--quick: 400)")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--versions", type=int, default=None, help="weight versions timed (default 100, --quick: 30)")
     p.add_argument("--quick", action="store_true", help="a short run (under a minute)")
     args = p.parse_args()
+    args.actors = [int(n) for n in str(args.actors).split(",")]
     args.batches = args.batches or (400 if args.quick else 2000)
     args.versions = args.versions or (30 if args.quick else 100)
     window_s = 1.5 if args.quick else 3.0
@@ -127,7 +141,8 @@ def main() -> None:
             print(f"learner ingest: {total} transitions in {args.batches} batches of {n} "
                   f"({len(payloads[0])} bytes each) in {ingest_s:.2f} s: {transitions_per_s:,.0f} transitions/s")
 
-            # 2-3. actors, free-running; this process plays coordinator and learners
+            # 2-4. actors; this process plays coordinator and learners: it announces the phase, with the
+            # credits that let chosen actors run and hold the others, and serves weights
             tensors = random_policy_arrays(obs_dim, act_dim, cfg.protagonist.hidden, 0)
             held: dict[str, bytes] = {}
 
@@ -135,13 +150,23 @@ def main() -> None:
                 return encode(Weights(run_id=RUN, role=role, net="policy", version=version,  # type: ignore[arg-type]
                                       tensors=tensors, meta={}))
 
-            def phase(seq: int) -> bytes:
-                return encode(PhaseAnnouncement(run_id=RUN, seq=seq, iteration=0, iterations=1,
-                                                phase="protagonist", quota=10**9, counted=0, adversary_version=1,
-                                                protagonist_version=1, value_version=0, credits=None, tickets=None,
-                                                eval_round=0, eval_version=0, eval_starts=None))
+            seq = 0
 
-            held[keys.phase] = phase(0)
+            def announce(running: set[str] | None, phase: str = "protagonist") -> None:
+                """The phase, with credits that let ``running`` run free and hold everyone else (None: all)."""
+                nonlocal seq
+                credits = None if running is None else {a: (10**12 if a in running else 0) for a in everyone}
+                held[keys.phase] = encode(PhaseAnnouncement(
+                    run_id=RUN, seq=seq, iteration=0, iterations=1, phase=phase, quota=10**9, counted=0,  # type: ignore[arg-type]
+                    adversary_version=1, protagonist_version=1, value_version=0, credits=credits, tickets=None,
+                    eval_round=0, eval_version=0, eval_starts=None))
+                session.put(keys.phase, held[keys.phase], congestion_control=block)
+                seq += 1
+
+            singles = [f"actor-{i}" for i in range(max(args.actors))]
+            host = "actor-host2"  # one actor host with two env workers (envs_per_actor 2)
+            everyone = [*singles, host]
+            announce(set())
             held[keys.weights("protagonist")] = weights("protagonist", 1)
             held[keys.weights("adversary")] = weights("adversary", 1)
             for key in list(held):
@@ -154,51 +179,106 @@ def main() -> None:
 
             session.declare_queryable(keys.tickets_sub(), no_tickets)
             wpub = session.declare_publisher(keys.weights("protagonist"), congestion_control=block)
-            for i in range(args.actors):
-                procs.append(start("services.actor", cfg_path, port, work, f"actor-{i}"))
-            wait_status(session, keys, "actor", args.actors)
-            time.sleep(window_s * 2 / 3)
-            before = {s.process_id: s.counters["steps"] for s in query_status(session, keys, "actor")}
-            t0 = time.perf_counter()
-            time.sleep(window_s)
-            after = {s.process_id: s.counters["steps"] for s in query_status(session, keys, "actor")}
-            dt = time.perf_counter() - t0
-            actor_rates = [(after[a] - before[a]) / dt for a in before]
+            data2 = yaml.safe_load(cfg_path.read_text())
+            data2["service"]["envs_per_actor"] = 2
+            cfg2_path = work / "config-host2.yaml"
+            cfg2_path.write_text(yaml.safe_dump(data2))
+            pids: dict[str, int] = {}
+            for a in singles:
+                procs.append(start("services.actor", cfg_path, port, work, a))
+                pids[a] = procs[-1].pid
+            procs.append(start("services.actor", cfg2_path, port, work, host))
+            pids[host] = procs[-1].pid
+            wait_status(session, keys, "actor", len(everyone))
+
+            def steps(running: set[str]) -> dict[str, int]:
+                while True:
+                    got = {s.process_id: int(s.counters["steps"]) for s in query_status(session, keys, "actor")}
+                    if running <= set(got):
+                        return got
+
+            def steps_per_s(running: set[str]) -> dict[str, tuple[float, float]]:
+                """Steps per second and steps per CPU second of each of ``running`` (everyone else held), from
+                their status and their processes' CPU time over one window."""
+                announce(running)
+                time.sleep(window_s / 3)
+                before, cpu0 = steps(running), {a: cpu_seconds(pids[a]) for a in running}
+                t0 = time.perf_counter()
+                time.sleep(window_s)
+                after, cpu1 = steps(running), {a: cpu_seconds(pids[a]) for a in running}
+                dt = time.perf_counter() - t0
+                return {a: ((after[a] - before[a]) / dt, (after[a] - before[a]) / max(cpu1[a] - cpu0[a], 1e-9))
+                        for a in running}
 
             policy = NumpyPolicy(tensors, seed=0)
-            obs, _ = env.reset(seed=0)
-            steps, t0 = 0, time.perf_counter()
-            while time.perf_counter() - t0 < window_s:
-                action = policy.act(obs)
-                obs, _, terminated, truncated, _ = env.step(to_env_action(action, env.action_space))
-                steps += 1
-                if terminated or truncated:
-                    obs, _ = env.reset()
-            bare = steps / (time.perf_counter() - t0)
-            per_actor = float(np.mean(actor_rates))
-            print(f"actor: {per_actor:,.0f} steps/s per actor ({args.actors} actors, free-running) vs bare env step + "
-                  f"numpy policy {bare:,.0f} steps/s: overhead {1e6 / per_actor - 1e6 / bare:.0f} us a step")
+            to_env = action_mapper(env.action_space)
 
-            latencies = []
-            for version in range(2, 2 + args.versions):
-                t0 = time.perf_counter()
-                wpub.put(weights("protagonist", version))
-                held[keys.weights("protagonist")] = weights("protagonist", version)
-                while True:
-                    sts = query_status(session, keys, "actor", 0.5)
-                    if len(sts) == args.actors and all(s.counters["protagonist_version"] >= version for s in sts):
-                        break
-                latencies.append(time.perf_counter() - t0)
-                time.sleep(0.05)
-            lat = np.array(latencies) * 1e3
-            print(f"weight propagation (publish -> in use at all {args.actors} actors, incl. one status query): "
-                  f"median {np.median(lat):.1f} ms, p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms "
-                  f"over {len(lat)} versions")
-            session.put(keys.phase, encode(PhaseAnnouncement(
-                run_id=RUN, seq=1, iteration=0, iterations=1, phase="done", quota=0, counted=0,
-                adversary_version=1, protagonist_version=1 + args.versions, value_version=0, credits=None, tickets=None,
-                eval_round=0, eval_version=0, eval_starts=None)),
-                congestion_control=block)
+            def bare_steps_per_s() -> tuple[float, float]:
+                """env.step + numpy policy + the action map in a bare loop here (every actor held): steps per
+                second and per CPU second of this thread."""
+                announce(set())
+                time.sleep(0.2)
+                obs, _ = env.reset(seed=0)
+                steps, t0, c0 = 0, time.perf_counter(), time.thread_time()
+                while time.perf_counter() - t0 < window_s:
+                    action = policy.act(obs)
+                    obs, _, terminated, truncated, _ = env.step(to_env(action))
+                    steps += 1
+                    if terminated or truncated:
+                        obs, _ = env.reset()
+                return steps / (time.perf_counter() - t0), steps / (time.thread_time() - c0)
+
+            # 2. one actor alone against the bare loop alone, alternating (load from elsewhere hits both). On a
+            # shared machine wall-clock rates follow the other jobs; steps per CPU second (the actor's whole
+            # process: its Zenoh threads too) do not, and give the overhead.
+            wall, cpu, actor_rates, bare_rates = [], [], [], []
+            for _ in range(3 if args.quick else 5):
+                bare, bare_cpu = bare_steps_per_s()
+                rate, rate_cpu = steps_per_s({singles[0]})[singles[0]]
+                wall.append(bare / rate)
+                cpu.append(bare_cpu / rate_cpu)
+                actor_rates.append((rate, rate_cpu))
+                bare_rates.append((bare, bare_cpu))
+            a_wall, a_cpu = np.median(actor_rates, axis=0)
+            b_wall, b_cpu = np.median(bare_rates, axis=0)
+            print(f"actor: {a_wall:,.0f} steps/s per actor (one actor alone, free-running; {a_cpu:,.0f} per CPU "
+                  f"second) "
+                  f"vs bare env step + numpy policy {b_wall:,.0f} steps/s ({b_cpu:,.0f} per CPU second): "
+                  f"overhead {100 * (np.median(cpu) - 1):.0f} % of CPU time a step "
+                  f"({1e6 / a_cpu - 1e6 / b_cpu:.0f} us), {100 * (np.median(wall) - 1):.0f} % in wall-clock rate; "
+                  f"medians of {len(cpu)} alternating windows, load average {os.getloadavg()[0]:.1f}")
+            print(f"actor_loop_overhead_pct: {100 * (np.median(cpu) - 1):.0f}")
+
+            # 3. one actor host: 1 env worker against 2 (processes), each alone
+            one = float(np.median([steps_per_s({singles[0]})[singles[0]][0] for _ in range(2)]))
+            two = float(np.median([steps_per_s({host})[host][0] for _ in range(2)]))
+            print(f"actor host: {one:,.0f} steps/s with 1 worker, {two:,.0f} steps/s with 2 worker processes "
+                  f"({two / one:.2f}x; {os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f})")
+
+            # 4. weight propagation: publish -> in use at every running actor (one status query included)
+            version = 1
+            for n in args.actors:
+                running = set(singles[:n])
+                announce(running)
+                time.sleep(0.3)
+                latencies = []
+                for _ in range(args.versions):
+                    version += 1
+                    payload = weights("protagonist", version)
+                    t0 = time.perf_counter()
+                    wpub.put(payload)
+                    held[keys.weights("protagonist")] = payload
+                    while True:
+                        sts = [s for s in query_status(session, keys, "actor", 0.5) if s.process_id in running]
+                        if len(sts) == n and all(s.counters["protagonist_version"] >= version for s in sts):
+                            break
+                    latencies.append(time.perf_counter() - t0)
+                    time.sleep(0.05)
+                lat = np.array(latencies) * 1e3
+                print(f"weight propagation (publish -> in use at all {n} actors, incl. one status query): "
+                      f"median {np.median(lat):.1f} ms, p99 {np.percentile(lat, 99):.1f} ms, max {lat.max():.1f} ms "
+                      f"over {len(lat)} versions")
+            announce(None, "done")
         finally:
             for proc in procs:
                 proc.terminate()

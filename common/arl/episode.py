@@ -1,7 +1,8 @@
 """One ARL episode: the adversary acts ``H_A`` steps from a reset state, then the protagonist ``H_P``.
 
-This is the one place that defines what an episode is; the reference runner and the distributed actor
-both call :func:`run_episode`, and only differ in what they do with each transition (``sink``).
+This is the one place that defines what an episode is: :class:`Episode`, a stepper that the distributed
+actor's workers and the reference runner step between their own checks (credit, phase, weights);
+:func:`run_episode` steps one to its end with given policies (evaluation, tests, demos).
 
 Rules, chosen here and documented in ``docs/algorithm.md``:
 
@@ -29,7 +30,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Final, Protocol
+from typing import Any, Final, NamedTuple, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -86,8 +87,10 @@ def action_mapper(space: gym.spaces.Box) -> Callable[[np.ndarray], np.ndarray]:
     half_range = 0.5 * (space.high.astype(np.float64) - low)
     dtype = space.dtype
 
+    minimum, maximum, asarray, f64 = np.minimum, np.maximum, np.asarray, np.float64
+
     def to_env(action: np.ndarray) -> np.ndarray:
-        a = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        a = minimum(maximum(asarray(action, dtype=f64), -1.0), 1.0)  # np.clip's values, without its wrapper
         return (low + (a + 1.0) * half_range).astype(dtype)
 
     return to_env
@@ -119,6 +122,143 @@ def explore(policy: Policy, act_dim: int, epsilon: float, rng: np.random.Generat
     return act
 
 
+class Transition(NamedTuple):
+    """One decision of ``role`` and what followed it, as the learner stores it. For the adversary,
+    ``reward`` is what is stored: 0 where the learner puts ``-V_P(s')`` when it samples, the fixed
+    terminal reward where the task ended."""
+
+    role: str
+    obs: np.ndarray
+    action: np.ndarray
+    reward: float
+    next_obs: np.ndarray
+    terminated: bool
+    truncated: bool
+
+
+class Episode:
+    """One ARL episode as a stepper: the caller asks whose turn it is (:attr:`role`, ``None`` once the
+    episode is over), decides on :attr:`obs` with that role's policy, and hands the action to
+    :meth:`step`, which returns the transition. Whatever the caller does between steps (flow control,
+    weight swaps, giving the episode up) is its own business: the episode never calls out, except to
+    ``value`` (the adversary's ``-V_P(s')`` for reports, when given).
+
+    The env is reset when the episode is made. With ``adversary_horizon == 0`` (plain SAC, and evaluation)
+    the protagonist acts from the start. ``adversary_repeat`` holds each adversary action for that many
+    env steps (an extension, see ``docs/algorithm.md``); the adversary's transition then spans them, from
+    the state it decided in to the state after the last of them. :attr:`env_returns` sums the env's own
+    reward over each role's steps (a report's ``adversary_return`` in ``arl run``).
+    """
+
+    def __init__(self, env: gym.Env, adversary_horizon: int = 0, value: ValueFn | None = None,
+                 start: Any = TRAIN, seed: int | None = None, adversary_repeat: int = 1,
+                 to_env: Callable[[np.ndarray], np.ndarray] | None = None) -> None:
+        """``to_env`` maps a policy action onto the env's box (default :func:`action_mapper` of its space;
+        a caller running many episodes on one env passes its own, made once)."""
+        if adversary_repeat < 1:
+            raise ValueError(f"adversary_repeat must be at least 1, got {adversary_repeat}")
+        space = env.action_space
+        assert isinstance(space, gym.spaces.Box)
+        self.horizon_p = horizon(env)
+        if adversary_horizon > self.horizon_p:
+            raise ValueError(f"adversary_horizon {adversary_horizon} exceeds the env's horizon {self.horizon_p}")
+        self.env, self.start, self.value = env, start, value
+        self.adversary_horizon, self.adversary_repeat = adversary_horizon, adversary_repeat
+        self._to_env = to_env if to_env is not None else action_mapper(space)
+        obs, _ = env.reset(seed=seed, options={"start": start})
+        self.obs: np.ndarray = obs
+        """The observation the role whose turn it is decides on."""
+        self.role: str | None = ADVERSARY if adversary_horizon > 0 else PROTAGONIST
+        """Whose turn it is; ``None`` once the episode is over."""
+        self.adversary_steps = 0
+        self.protagonist_steps = 0
+        self.adversary_return = 0.0
+        self.protagonist_return = 0.0
+        self.env_returns = {ADVERSARY: 0.0, PROTAGONIST: 0.0}
+        self.success = False
+        self.ended_by_adversary = False
+        self.terminated = False
+        """The env reported a terminal state on the episode's last step (see :class:`EpisodeResult`)."""
+        self.truncated = False
+        """The episode was cut by the time limit on its last step (see :class:`EpisodeResult`)."""
+        self.handover: np.ndarray | None = np.array(obs, copy=True) if adversary_horizon == 0 else None
+
+    @property
+    def done(self) -> bool:
+        return self.role is None
+
+    def step(self, action: np.ndarray) -> Transition:
+        """One decision of :attr:`role` (an action in ``[-1, 1]^d``) and the transition it made."""
+        if self.role is PROTAGONIST:
+            return self._protagonist(action)
+        if self.role is ADVERSARY:
+            return self._adversary(action)
+        raise RuntimeError("the episode is over")
+
+    def _adversary(self, action: np.ndarray) -> Transition:
+        action = np.asarray(action, dtype=np.float32)
+        h_a, repeat = self.adversary_horizon, self.adversary_repeat
+        decisions_left = -(-(h_a - self.adversary_steps) // repeat)  # this one included
+        decision_obs = self.obs
+        env_action = self._to_env(action)
+        env_return = 0.0
+        for _ in range(repeat):  # the action is held for up to adversary_repeat env steps
+            next_obs, reward, terminated, truncated, info = self.env.step(env_action)
+            env_return += float(reward)
+            self.adversary_steps += 1
+            last = self.adversary_steps == h_a
+            if terminated or last:
+                break
+            if truncated:
+                raise RuntimeError("the env truncated during the adversary's steps; its horizon is too short")
+        self.env_returns[ADVERSARY] += env_return
+        if terminated:
+            stored = adversary_terminal_reward(float(reward), bool(info.get("success", False)), decisions_left)
+            self.adversary_return += stored
+        else:
+            stored = 0.0  # -V_P(s') is added by the learner when it samples
+            self.adversary_return -= float(self.value(next_obs)) if self.value is not None else 0.0
+        self.obs = next_obs
+        if terminated:  # the task ended in the adversary's step: the protagonist does not act
+            self.role = None
+            self.ended_by_adversary = self.terminated = True
+            self.handover = np.array(next_obs, copy=True)
+        elif last:  # the protagonist takes over where the adversary left the system (no physical reset)
+            self.obs, _ = self.env.reset(options={"start": CURRENT})
+            self.handover = np.array(self.obs, copy=True)
+            self.role = PROTAGONIST
+        return Transition(ADVERSARY, decision_obs, action, stored, next_obs, bool(terminated),
+                          bool(last and not terminated))
+
+    def _protagonist(self, action: np.ndarray) -> Transition:
+        action = np.asarray(action, dtype=np.float32)
+        obs = self.obs
+        next_obs, reward, terminated, truncated, info = self.env.step(self._to_env(action))
+        self.protagonist_steps = steps = self.protagonist_steps + 1
+        terminated = bool(terminated)
+        out_of_time = steps == self.horizon_p
+        self.terminated = terminated
+        self.truncated = bool(truncated) or (out_of_time and not terminated)
+        truncated = bool(truncated) or out_of_time
+        reward = float(reward)
+        self.protagonist_return += reward
+        self.env_returns[PROTAGONIST] += reward
+        if not self.success and info.get("success", False):
+            self.success = True
+        self.obs = next_obs
+        if terminated or truncated:
+            self.role = None
+        return Transition(PROTAGONIST, obs, action, reward, next_obs, terminated, truncated)
+
+    def result(self) -> EpisodeResult:
+        """What the episode did (once it is over)."""
+        if self.role is not None:
+            raise RuntimeError("the episode is not over")
+        return EpisodeResult(self.start, self.adversary_steps, self.protagonist_steps, self.adversary_return,
+                             self.protagonist_return, self.success, self.ended_by_adversary, self.handover,
+                             terminated=self.terminated, truncated=self.truncated)
+
+
 def run_episode(
     env: gym.Env,
     protagonist: Policy,
@@ -130,76 +270,18 @@ def run_episode(
     seed: int | None = None,
     adversary_repeat: int = 1,
 ) -> EpisodeResult:
-    """Run one ARL episode and hand every transition to ``sink(role, ...)`` as it happens.
-
-    With ``adversary_horizon == 0`` (plain SAC, and evaluation) the protagonist acts from the start.
-    ``value`` gives the adversary's reward ``-V_P(s')`` at collection time (0 when not given).
-    ``adversary_repeat`` holds each adversary action for that many env steps (an extension, see
-    ``docs/algorithm.md``); the adversary's transition then spans them, from the state it decided in to
-    the state after the last of them.
-    """
+    """Step one :class:`Episode` to its end with these policies, handing every transition to
+    ``sink(role, ...)`` as it happens (see :class:`Episode` for the arguments)."""
     if adversary_repeat < 1:
         raise ValueError(f"adversary_repeat must be at least 1, got {adversary_repeat}")
-    space = env.action_space
-    assert isinstance(space, gym.spaces.Box)
-    to_env = action_mapper(space)
-    H_P = horizon(env)
-    if adversary_horizon > H_P:
-        raise ValueError(f"adversary_horizon {adversary_horizon} exceeds the env's horizon {H_P}")
+    if adversary_horizon > horizon(env):
+        raise ValueError(f"adversary_horizon {adversary_horizon} exceeds the env's horizon {horizon(env)}")
     if adversary_horizon > 0 and adversary is None:
         raise ValueError("adversary_horizon > 0 needs an adversary policy")
-
-    obs, _ = env.reset(seed=seed, options={"start": start})
-    adv_return = 0.0
-    adv_steps = 0
-    while adv_steps < adversary_horizon:
-        assert adversary is not None
-        decisions_left = -(-(adversary_horizon - adv_steps) // adversary_repeat)  # this one included
-        decision_obs = obs
-        action = np.asarray(adversary(obs), dtype=np.float32)
-        env_action = to_env(action)
-        for _ in range(adversary_repeat):  # the action is held for up to adversary_repeat env steps
-            next_obs, reward, terminated, truncated, info = env.step(env_action)
-            adv_steps += 1
-            last = adv_steps == adversary_horizon
-            if terminated or last:
-                break
-            if truncated:
-                raise RuntimeError("the env truncated during the adversary's steps; its horizon is too short")
-            obs = next_obs
-        if terminated:
-            stored = adversary_terminal_reward(float(reward), bool(info.get("success", False)), decisions_left)
-            adv_return += stored
-        else:
-            stored = 0.0  # -V_P(s') is added by the learner when it samples
-            adv_return -= float(value(next_obs)) if value is not None else 0.0
+    episode = Episode(env, adversary_horizon, value, start, seed, adversary_repeat)
+    policies = {PROTAGONIST: protagonist, ADVERSARY: adversary}
+    while (role := episode.role) is not None:
+        t = episode.step(policies[role](episode.obs))  # type: ignore[misc]
         if sink is not None:
-            sink(ADVERSARY, decision_obs, action, stored, next_obs, bool(terminated), bool(last and not terminated))
-        obs = next_obs
-        if terminated:
-            return EpisodeResult(start, adv_steps, 0, adv_return, 0.0, False, True, np.array(obs, copy=True),
-                                 terminated=True, truncated=False)
-
-    if adversary_horizon > 0:
-        obs, _ = env.reset(options={"start": CURRENT})
-    handover = np.array(obs, copy=True)
-    ret = 0.0
-    steps = 0
-    success = False
-    ended_terminal = ended_by_time = False
-    for _ in range(H_P):
-        action = np.asarray(protagonist(obs), dtype=np.float32)
-        next_obs, reward, terminated, truncated, info = env.step(to_env(action))
-        steps += 1
-        ended_terminal = bool(terminated)
-        ended_by_time = bool(truncated) or (steps == H_P and not terminated)
-        truncated = bool(truncated) or steps == H_P
-        ret += float(reward)
-        success = success or bool(info.get("success", False))
-        if sink is not None:
-            sink(PROTAGONIST, obs, action, float(reward), next_obs, bool(terminated), bool(truncated))
-        obs = next_obs
-        if terminated or truncated:
-            break
-    return EpisodeResult(start, adv_steps, steps, adv_return, ret, success, False, handover,
-                         terminated=ended_terminal, truncated=ended_by_time)
+            sink(*t)
+    return episode.result()

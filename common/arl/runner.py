@@ -2,7 +2,8 @@
 
 Small on purpose: the product is the distributed service; this runner is what its tests and benchmarks
 are measured against, and what ``arl train`` runs. Everything it does goes through the same pieces the
-services use: :func:`common.arl.episode.run_episode`, :class:`common.arl.schedule.PhaseClock`, the SAC
+services use: the episode stepper :class:`common.arl.episode.Episode` (stepped here as an actor's worker
+steps it), :class:`common.arl.schedule.PhaseClock`, the SAC
 agent and replay buffer of :mod:`common.sac`.
 
 Updates follow Algorithm 1: the role whose phase it is does ``updates_per_step`` gradient steps after
@@ -25,11 +26,12 @@ import yaml
 from common.arl.episode import (
     ADVERSARY,
     PROTAGONIST,
+    Episode,
     EpisodeResult,
     Policy,
+    action_mapper,
     explore,
     random_policy,
-    run_episode,
 )
 from common.arl.evaluate import evaluate, write_figures
 from common.arl.instruments import cell_graph, evaluation_instruments, rounded, starts_as_states
@@ -98,12 +100,7 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
         learners[ADVERSARY] = RoleLearner(obs_dim, act_dim, cfg.adversary, seed=cfg.seed + 1,
                                           relabel=lambda batch: relabel_adversary(batch, protagonist.agent.vf))
     clock = PhaseClock(arl.adversary_episodes, arl.protagonist_episodes, arl.iterations)
-
-    def sink(role: str, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray,
-             terminated: bool, truncated: bool) -> None:
-        learner = learners.get(role)
-        if learner is not None:  # a random adversary learns nothing and keeps no data
-            learner.add(obs, action, reward, next_obs, terminated, truncated, learn=role == clock.phase)
+    to_env = action_mapper(env.action_space)
 
     def protagonist_act(obs: np.ndarray) -> np.ndarray:
         return protagonist.agent.act(obs, deterministic=False)
@@ -153,9 +150,19 @@ def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) 
             acting_adversary = adversary
             if adversary is not None and arl.random_adversary_episode(phase, rng):
                 acting_adversary = explore(adversary, act_dim, 1.0, rng)  # uniform decisions this episode
-            result: EpisodeResult = run_episode(
-                env, protagonist_act, acting_adversary, arl.draw_adversary_horizon(rng), value, sink,
-                seed=int(rng.integers(2**31)), adversary_repeat=arl.adversary_action_repeat)
+            h_a = arl.draw_adversary_horizon(rng)
+            if h_a > 0 and acting_adversary is None:
+                raise ValueError("adversary_horizon > 0 needs an adversary policy")
+            ep = Episode(env, h_a, value, seed=int(rng.integers(2**31)),
+                         adversary_repeat=arl.adversary_action_repeat, to_env=to_env)
+            policies = {PROTAGONIST: protagonist_act, ADVERSARY: acting_adversary}
+            while (role := ep.role) is not None:
+                t = ep.step(policies[role](ep.obs))  # type: ignore[misc]
+                learner = learners.get(role)
+                if learner is not None:  # a random adversary learns nothing and keeps no data
+                    learner.add(t.obs, t.action, t.reward, t.next_obs, t.terminated, t.truncated,
+                                learn=role == phase)
+            result: EpisodeResult = ep.result()
             episode += 1
             env_steps += result.adversary_steps + result.protagonist_steps
             record = {"kind": "episode", "episode": episode, "iteration": iteration, "phase": phase,

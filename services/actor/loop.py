@@ -1,15 +1,17 @@
 """The actor: runs ARL episodes with the latest policies and sends what it saw. Torch-free on purpose.
 
-One process, one Zenoh session, ``envs_per_actor`` env threads. An episode starts only on a ticket of
-the coordinator's (:meth:`Shared.take_work`), and belongs to the ``(iteration, phase)`` of its ticket.
-In the phase ``"evaluation"`` the threads run the evaluation starts the coordinator gave this actor
+One process, one Zenoh session, ``envs_per_actor`` env workers (:mod:`services.actor.worker`): one env
+steps in a thread of this process; more step in worker processes of their own (spawned), so one actor
+host uses all its cores. An episode starts only on a ticket of the coordinator's
+(:meth:`Shared.take_work`), and belongs to the ``(iteration, phase)`` of its ticket.
+In the phase ``"evaluation"`` the workers run the evaluation starts the coordinator gave this actor
 instead: the protagonist alone, deterministic, from ``eval_starts()[i]``, one report each, no
 transitions, no credit.
-Per episode (``common.arl.episode``): the adversary for ``H_A`` steps from ``mu_R``, then the
-protagonist for ``H_P`` steps. Before every step the acting thread (``before_step``):
+Per episode (the stepper ``common.arl.episode.Episode``): the adversary for ``H_A`` steps from ``mu_R``,
+then the protagonist for ``H_P`` steps. Between steps the worker itself (never the episode):
 
 1. waits while the coordinator's credit does not allow another training step (flow control; it sends
-   its unsent transitions first, so the learners can catch up on them);
+   its unsent transitions first, so the learners can catch up on them): :class:`StepGate`;
 2. swaps in the newest weights that arrived (never waiting for any);
 3. notes the (iteration, phase) announced now: each transition carries it, with the acting version.
 
@@ -21,20 +23,21 @@ never counted), everything produced is sent, and the session stays open ``linger
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import secrets
+import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import zenoh
 
-from common.arl.episode import ADVERSARY, PROTAGONIST, EpisodeResult, explore, random_policy, run_episode
+from common.arl.episode import ADVERSARY, PROTAGONIST
 from common.envs.factory import make_env
-from common.envs.starts import eval_starts
 from common.keys import RunKeys
 from common.messages import (
     DropCounter,
@@ -48,50 +51,24 @@ from common.messages import (
     encode,
     seq_start,
 )
-from common.robot_protocol import HardwareUnavailableError
-from common.sac.numpy_policy import NumpyPolicy
 from common.service_config import run_shape
 from common.zenoh_session import open_session
 from services.actor.retain import Retain
+from services.actor.worker import (
+    EvalJob,
+    Job,
+    PolicySlot,
+    StepGate,
+    TrainJob,
+    WeightBoard,
+    Worker,
+    WorkerSpec,
+    start_children,
+)
 from services.guard import PhaseGate, network_shapes, weights_fit
 from services.runtime import ServiceArgs, env_dims, log, stop_event
 
 SERVICE = "actor"
-
-
-class StopEpisodeError(Exception):
-    """Raised inside a step when the run is over or the process stops: the episode is abandoned."""
-
-
-class EvaluationStartedError(Exception):
-    """Raised inside a training step when the phase is ``"evaluation"`` (free-running, or a ticket
-    given up for this actor): the episode is abandoned, and the thread is free for the evaluation."""
-
-
-@dataclass
-class PolicySlot:
-    """The newest weights received for one role (set by the subscriber) and the one in use."""
-
-    pending: Weights | None = None
-    version: int = -1
-    policy: NumpyPolicy | None = None
-    swaps: int = 0
-
-    def offer(self, w: Weights) -> None:
-        if self.pending is None or w.version > self.pending.version:
-            self.pending = w  # a reference swap: atomic under the GIL; the acting thread picks it up
-
-    def refresh(self, seed: int) -> None:
-        """Swap in the pending weights if newer (between steps only)."""
-        w = self.pending
-        if w is not None and w.version > self.version:
-            try:
-                policy = NumpyPolicy(w.tensors, seed=seed + w.version)
-            except ValueError:
-                self.version = w.version  # malformed arrays: keep the old policy, do not retry
-                return
-            self.policy, self.version = policy, w.version
-            self.swaps += 1
 
 
 @dataclass
@@ -99,10 +76,9 @@ class Shared:
     """State shared by the env threads and the subscribers of one actor process."""
 
     actor_id: str
+    gate: StepGate
     lock: threading.Condition = field(default_factory=threading.Condition)
     phase: PhaseAnnouncement | None = None
-    steps: int = 0
-    """Training steps taken (both roles), what credits are compared with."""
     episodes_reported: int = 0
     episodes_abandoned: int = 0
     next_episode: int = 0
@@ -119,8 +95,6 @@ class Shared:
     ticket_used: set[int] = field(default_factory=set)
     ticket_waits: int = 0
     ticket_wait_s: float = 0.0
-    waits: int = 0
-    wait_s: float = 0.0
     transitions_sent: int = 0
     batches_sent: int = 0
     slots: dict[str, PolicySlot] = field(default_factory=lambda: {PROTAGONIST: PolicySlot(), ADVERSARY: PolicySlot()})
@@ -130,6 +104,8 @@ class Shared:
         with self.lock:
             if self.phase is None or msg.seq > self.phase.seq:
                 self.phase = msg
+                self.gate.announce(msg.phase, msg.iteration,
+                                   None if msg.credits is None else msg.credits.get(self.actor_id, 0))
                 self.lock.notify_all()
 
     def take_work(self, stop: threading.Event) -> tuple[tuple[int, str], int | None] | EvalJob | NeedIds | None:
@@ -179,15 +155,6 @@ class Shared:
                 self.ticket_waits += 1
                 self.ticket_wait_s += time.monotonic() - t0
 
-    def allowed(self) -> bool:
-        """Whether one more training step is within the credit (call with the lock held)."""
-        p = self.phase
-        if p is None or p.phase == "done":
-            return False
-        if p.credits is None:
-            return True
-        return self.steps < p.credits.get(self.actor_id, 0)
-
 
 class NeedIds:
     """What :meth:`Shared.take_work` returns when the coordinator must be asked for ticket ids."""
@@ -196,42 +163,8 @@ class NeedIds:
 NEED_IDS = NeedIds()
 
 
-@dataclass(frozen=True)
-class EvalJob:
-    """One evaluation start to run: ``eval_starts()[index]`` with protagonist ``version``."""
-
-    round: int
-    version: int
-    iteration: int
-    index: int
-
-
-class Batcher:
-    """The unsent transitions of one role of one env thread."""
-
-    def __init__(self, role: str, obs_dim: int, act_dim: int) -> None:
-        self.role = role
-        self.rows: list[tuple[Any, ...]] = []
-        self.tag: tuple[int, str] | None = None
-        self.obs_dim, self.act_dim = obs_dim, act_dim
-
-    def batch(self, run_id: str, actor_id: str, seq: int, **provenance: str) -> TransitionBatch:
-        cols = list(zip(*self.rows, strict=True))
-        assert self.tag is not None
-        return TransitionBatch(
-            run_id=run_id, role=self.role, actor_id=actor_id, seq=seq,  # type: ignore[arg-type]
-            iteration=self.tag[0], phase=self.tag[1],  # type: ignore[arg-type]
-            episode_ids=np.array(cols[0], dtype=np.int64), policy_versions=np.array(cols[1], dtype=np.int64),
-            obs=np.array(cols[2], dtype=np.float32).reshape(-1, self.obs_dim),
-            actions=np.array(cols[3], dtype=np.float32).reshape(-1, self.act_dim),
-            rewards=np.array(cols[4], dtype=np.float32),
-            next_obs=np.array(cols[5], dtype=np.float32).reshape(-1, self.obs_dim),
-            terminated=np.array(cols[6], dtype=bool), truncated=np.array(cols[7], dtype=bool),
-            **provenance)  # type: ignore[arg-type]
-
-
 def run(args: ServiceArgs) -> int:
-    """The actor process: connect, then run episodes in ``envs_per_actor`` threads until the run is done."""
+    """The actor process: connect, then run episodes in ``envs_per_actor`` workers until the run is done."""
     cfg, svc = args.config, args.config.service
     actor_id = args.process_id
     say = log(SERVICE, actor_id)
@@ -239,15 +172,17 @@ def run(args: ServiceArgs) -> int:
     keys = RunKeys(svc.run_id)
     obs_dim, act_dim, _ = env_dims(cfg)
     shape = run_shape(cfg, obs_dim, act_dim)
-    shared = Shared(actor_id)
-    if args.extra.get("robot") is not None:
+    # A hardware actor (``--robot ID``, docs/robot.md): one env on the robot, behind the safety layer.
+    robot_id: str | None = args.extra.get("robot")
+    n_workers = svc.envs_per_actor if robot_id is None else 1
+    step_gate = StepGate(n_workers)
+    shared = Shared(actor_id, step_gate)
+    if robot_id is not None:
         shared.hardware_eval_episodes = svc.robot.eval_episodes
     secret = secrets.token_urlsafe(32)  # binds this actor id at the coordinator: only it gets its ticket ids
     learning_adversary = cfg.arl.adversary == "sac"
     roles_needed = [PROTAGONIST] + ([ADVERSARY] if learning_adversary else [])
     started = time.time()
-    # A hardware actor (``--robot ID``, docs/robot.md): one env on the robot, behind the safety layer.
-    robot_id: str | None = args.extra.get("robot")
     kind = "sim" if robot_id is None else "hardware"
     provenance: dict[str, Any] = {"actor_kind": kind, "robot_id": robot_id or ""}
     hardware_envs: list[Any] = []
@@ -259,6 +194,12 @@ def run(args: ServiceArgs) -> int:
     gate = PhaseGate(shared.drops)
     nets = network_shapes(cfg, obs_dim, act_dim)
     principal = SERVICE if robot_id is None else "hardware_actor"
+    # workers in processes of their own read the weights from shared memory, sized for the run's policies
+    board = None if n_workers == 1 else WeightBoard(
+        65536 + max(4 * sum(int(np.prod(s)) for s in nets[(r, "policy")].values()) for r in (PROTAGONIST, ADVERSARY)))
+    # A worker thread holds the GIL between steps: Zenoh's callbacks (weights, phase, status queries) get
+    # it within this long (Python's default is 5 ms, two such waits a weight version's propagation).
+    sys.setswitchinterval(0.0005)
     with open_session(svc.zenoh_client(args.connect, principal)) as session:
         def on_phase(sample: zenoh.Sample, trusted: bool = False) -> None:
             msg = decode_or_drop(sample.payload.to_bytes(), shape, PhaseAnnouncement, shared.drops)
@@ -309,22 +250,25 @@ def run(args: ServiceArgs) -> int:
                 shared.drops.add("wrong_shape")  # another architecture: never adopted
             else:
                 shared.slots[msg.role].offer(msg)
+                if board is not None and not board.post(msg.role, msg.version, sample.payload.to_bytes()):
+                    shared.drops.add("too_large")
 
         def status() -> Status:
             p = shared.phase
             return Status(
                 run_id=svc.run_id, service=SERVICE, process_id=actor_id, time=time.time(),
-                counters={"steps": shared.steps, "episodes": shared.episodes_reported,
+                counters={"steps": step_gate.steps, "episodes": shared.episodes_reported,
                           "episodes_abandoned": shared.episodes_abandoned, "ticket_waits": shared.ticket_waits,
                           "ticket_wait_s": shared.ticket_wait_s, "eval_episodes": shared.eval_episodes,
-                          "credit_waits": shared.waits,
-                          "credit_wait_s": shared.wait_s, "transitions_sent": shared.transitions_sent,
+                          "credit_waits": step_gate.waits[0],
+                          "credit_wait_s": step_gate.waits[1], "transitions_sent": shared.transitions_sent,
                           "batches_sent": shared.batches_sent, "batches_retained": retain.held(),
                           "batches_resent": retain.resent, "retain_overflow": retain.overflow,
                           "learner_restarts_seen": retain.restarts_seen,
                           "weight_swaps": sum(s.swaps for s in shared.slots.values()),
-                          "protagonist_version": shared.slots[PROTAGONIST].version,
-                          "adversary_version": shared.slots[ADVERSARY].version,
+                          # the version every worker acts with (the oldest in use)
+                          "protagonist_version": step_gate.in_use(PROTAGONIST),
+                          "adversary_version": step_gate.in_use(ADVERSARY),
                           "uptime_s": time.time() - started,
                           **{f"safety_{k}": v for e in hardware_envs for k, v in e.safety.counts.items()},
                           **{f"stop_{k}": v for e in hardware_envs for k, v in e.stops.items()},
@@ -388,213 +332,51 @@ def run(args: ServiceArgs) -> int:
         seq = {role: seq_start(started) for role in roles_needed}  # a restart of this id never reuses one
         send_lock = threading.Lock()
 
-        def send(batcher: Batcher) -> None:
-            if not batcher.rows or batcher.role not in publishers:
-                batcher.rows.clear()
-                return
+        def send_batch(batch: TransitionBatch) -> None:
+            """Number, encode, publish and retain one worker's batch."""
+            role = batch.role
+            if role not in publishers:
+                return  # a random adversary's transitions: no learner keeps them
+            with send_lock:  # a worker's batch holds at most batch_transitions (its Batcher's capacity)
+                payload = encode(dataclasses.replace(batch, seq=seq[role]), shape.limits)
+                publishers[role].put(payload)
+                retain.sent(role, seq[role], payload)
+                seq[role] += 1
+                shared.batches_sent += 1
+                shared.transitions_sent += batch.n
+
+        def report(payload: bytes) -> None:
             with send_lock:
-                for i in range(0, len(batcher.rows), svc.batch_transitions):
-                    part = Batcher(batcher.role, obs_dim, act_dim)
-                    part.rows, part.tag = batcher.rows[i:i + svc.batch_transitions], batcher.tag
-                    payload = encode(part.batch(svc.run_id, actor_id, seq[batcher.role], **provenance),
-                                     shape.limits)
-                    publishers[batcher.role].put(payload)
-                    retain.sent(batcher.role, seq[batcher.role], payload)
-                    seq[batcher.role] += 1
-                    shared.batches_sent += 1
-                    shared.transitions_sent += len(part.rows)
-            batcher.rows.clear()
+                episodes_pub.put(payload)
 
-        def worker(index: int) -> None:
-            if robot_id is not None:
-                from services.actor.hardware import HardwareEnv, RobotLink  # pybullet: only on hardware
+        side = _Side(shared, stop, say, fetch_tickets, send_batch, report, shape.limits)
+        specs = [WorkerSpec(index=i, run_id=svc.run_id, actor_id=actor_id, seed=cfg.seed,
+                            actor_seed=_actor_seed(actor_id), obs_dim=obs_dim, act_dim=act_dim,
+                            batch_transitions=svc.batch_transitions, limits=shape.limits, shape=shape, arl=cfg.arl,
+                            env=cfg.env, provenance=provenance, hardware=robot_id is not None)
+                 for i in range(n_workers)]
+        threads: list[threading.Thread] = []
+        procs: list[Any] = []
+        if board is None:  # one env: a thread of this process
+            def worker() -> None:
+                if robot_id is not None:
+                    from services.actor.hardware import HardwareEnv, RobotLink  # pybullet: only on hardware
 
-                hw = HardwareEnv(RobotLink(session, keys, robot_id, shared.drops), svc.robot, cfg.env.kwargs,
-                                 stop, say)
-                hardware_envs.append(hw)
-                env = RewardTap(hw)
-            else:
-                env = RewardTap(make_env(cfg.env))
-            rng = np.random.default_rng([cfg.seed, _actor_seed(actor_id), index])
-            random_adversary = random_policy(act_dim, rng) if cfg.arl.adversary == "random" else None
-            batchers = {role: Batcher(role, obs_dim, act_dim) for role in (PROTAGONIST, ADVERSARY)}
-            current: dict[str, Any] = {}
-
-            def flush_all() -> None:
-                for b in batchers.values():
-                    send(b)
-
-            def before_step(role: str) -> tuple[int, str]:
-                """Flow control, weight swap and the phase tag of the step about to be taken."""
-                with shared.lock:
-                    if not shared.allowed() and not stop.is_set():
-                        shared.waits += 1
-                        t0 = time.monotonic()
-                        shared.lock.release()
-                        try:
-                            flush_all()  # what the credit paid for goes out before waiting for more
-                        finally:
-                            shared.lock.acquire()
-                        while not shared.allowed() and not stop.is_set() and not _done(shared):
-                            shared.lock.wait(0.1)
-                        shared.wait_s += time.monotonic() - t0
-                    p = shared.phase
-                    if stop.is_set() or p is None or p.phase == "done":
-                        raise StopEpisodeError
-                    if p.phase == "evaluation":
-                        raise EvaluationStartedError
-                    shared.steps += 1
-                    tag = (p.iteration, p.phase)
-                if robot_id is None:  # on hardware, weights change only between episodes
-                    shared.slots[role].refresh(cfg.seed)
-                env.role = role
-                current["tag"] = tag
-                return tag
-
-            def acting(role: str) -> Any:
-                def act(obs: np.ndarray) -> np.ndarray:
-                    before_step(role)
-                    if role == ADVERSARY and random_adversary is not None:
-                        current["version"] = 0
-                        return random_adversary(obs)
-                    slot = shared.slots[role]
-                    current["version"] = slot.version
-                    assert slot.policy is not None
-                    return slot.policy.act(obs, rng=rng)
-                return act
-
-            def sink(role: str, obs: np.ndarray, action: np.ndarray, reward: float, next_obs: np.ndarray,
-                     terminated: bool, truncated: bool) -> None:
-                b = batchers[role]
-                if not (np.all(np.isfinite(action)) and np.all(np.isfinite(obs)) and np.all(np.isfinite(next_obs))):
-                    shared.drops.add("non_finite_transition")  # refused by the safety layer; never sent
-                    return
-                tag = current["tag"]
-                if b.tag != tag:
-                    send(b)  # a batch holds one (iteration, phase)
-                    b.tag = tag
-                b.rows.append((current["episode"], current["version"], obs, action, reward, next_obs,
-                               terminated, truncated))
-                if len(b.rows) >= svc.batch_transitions:
-                    send(b)
-                current["last_version"][role] = current["version"]
-
-            def evaluate_start(job: EvalJob, episode_id: int) -> None:
-                """One deterministic protagonist episode from an evaluation start, and its report."""
-                slot = shared.slots[PROTAGONIST]
-                deadline = time.monotonic() + 30.0
-                slot.refresh(cfg.seed)
-                while slot.version < job.version and not stop.is_set() and time.monotonic() < deadline:
-                    time.sleep(0.01)  # the version under evaluation is on its way (announced first)
-                    slot.refresh(cfg.seed)
-                policy = slot.policy
-                assert policy is not None
-                if job.index >= 0:
-                    start, name, start_index = eval_starts(env)[job.index], "eval", job.index
-                else:  # a hardware actor's own: the reset distribution, the training starts in turn
-                    train = env.get_wrapper_attr("train_starts")()
-                    k = (-1 - job.index) % len(train)
-                    start, name, start_index = train[k], f"train/{k}", -1
+                    hw = HardwareEnv(RobotLink(session, keys, robot_id, shared.drops), svc.robot, cfg.env.kwargs,
+                                     stop, say)
+                    hardware_envs.append(hw)
+                    env: Any = hw
+                else:
+                    env = make_env(cfg.env)
                 try:
-                    result = run_episode(env, lambda obs: policy.act(obs, deterministic=True), start=start)
-                except HardwareUnavailableError as exc:
-                    say(f"evaluation episode {episode_id} abandoned: {exc}")
-                    return
-                report = EpisodeReport(
-                    run_id=svc.run_id, actor_id=actor_id, episode_id=episode_id, iteration=job.iteration,
-                    phase="evaluation", is_eval=True, start=name, start_index=start_index,
-                    protagonist_return=result.protagonist_return, adversary_return=0.0, success=result.success,
-                    terminated=result.terminated, adversary_steps=0,
-                    protagonist_steps=result.protagonist_steps, adversary_version=0,
-                    protagonist_version=slot.version, actor_steps=shared.steps, handover=_handover(result),
-                    **provenance, stop_reason=getattr(env.unwrapped, "stop_reason", ""))
-                with send_lock:
-                    episodes_pub.put(encode(report, shape.limits))
-                with shared.lock:
-                    shared.eval_episodes += 1
+                    Worker(specs[0], env, step_gate, _LocalHost(side, shared.slots, step_gate, cfg.seed)).run()
+                finally:
+                    env.close()
 
-            protagonist = acting(PROTAGONIST)
-            adversary = acting(ADVERSARY) if cfg.arl.adversary != "none" and robot_id is None else None
-            if adversary is not None:
-                adversary = explore(adversary, act_dim, cfg.arl.adversary_epsilon, rng)
-            try:
-                while not stop.is_set():
-                    with shared.lock:
-                        work = shared.take_work(stop)
-                        if work is None:
-                            break
-                        if not isinstance(work, NeedIds):
-                            episode_id = shared.next_episode
-                            shared.next_episode += 1
-                    if isinstance(work, NeedIds):
-                        if fetch_tickets() <= 0:
-                            stop.wait(0.05)  # not handed out yet (or the announcement ran ahead of it)
-                        continue
-                    if isinstance(work, EvalJob):
-                        evaluate_start(work, episode_id)
-                        continue
-                    ticket, ticket_id = work
-                    if ticket_id is not None:
-                        episode_id = ticket_id  # the episode is known by its ticket: only this actor has it
-                    current.clear()
-                    current.update(episode=episode_id, episode_tag=ticket,
-                                   last_version={PROTAGONIST: 0, ADVERSARY: 0})
-                    env.returns = {PROTAGONIST: 0.0, ADVERSARY: 0.0}
-                    if robot_id is not None:  # the episode's weights: the newest now, kept to its end
-                        for slot in shared.slots.values():
-                            slot.refresh(cfg.seed)
-                    try:
-                        acting_adversary = adversary
-                        if adversary is not None and cfg.arl.random_adversary_episode(ticket[1], rng):
-                            acting_adversary = explore(adversary, act_dim, 1.0, rng)  # uniform this episode
-                        h_a = cfg.arl.draw_adversary_horizon(rng) if acting_adversary is not None else 0
-                        result = run_episode(env, protagonist, acting_adversary, h_a,
-                                             None, sink,
-                                             seed=int(rng.integers(2**31)),
-                                             adversary_repeat=cfg.arl.adversary_action_repeat)
-                    except StopEpisodeError:
-                        with shared.lock:
-                            shared.episodes_abandoned += 1
-                        break
-                    except HardwareUnavailableError as exc:
-                        say(f"episode {episode_id} abandoned: {exc}")
-                        with shared.lock:
-                            shared.episodes_abandoned += 1
-                        flush_all()
-                        if stop.is_set():
-                            break
-                        continue
-                    except EvaluationStartedError:
-                        with shared.lock:
-                            shared.episodes_abandoned += 1
-                        flush_all()
-                        continue
-                    flush_all()  # transitions go no later than the end of their episode
-                    iteration, phase = current["episode_tag"]
-                    with shared.lock:
-                        total_steps = shared.steps
-                    report = EpisodeReport(
-                        run_id=svc.run_id, actor_id=actor_id, episode_id=episode_id, iteration=iteration,
-                        phase=phase, is_eval=False, start="train", start_index=-1,
-                        protagonist_return=result.protagonist_return, adversary_return=env.returns[ADVERSARY],
-                        success=result.success, terminated=result.terminated,
-                        adversary_steps=result.adversary_steps, protagonist_steps=result.protagonist_steps,
-                        adversary_version=current["last_version"][ADVERSARY],
-                        protagonist_version=current["last_version"][PROTAGONIST],
-                        actor_steps=total_steps, handover=_handover(result),
-                        **provenance, stop_reason=getattr(env.unwrapped, "stop_reason", ""))
-                    with send_lock:
-                        episodes_pub.put(encode(report, shape.limits))
-                    with shared.lock:
-                        shared.episodes_reported += 1
-            finally:
-                flush_all()  # whatever was produced goes out, even from an abandoned episode
-                env.close()
-
-        threads = [threading.Thread(target=worker, args=(i,), name=f"env-{i}", daemon=True)
-                   for i in range(svc.envs_per_actor if robot_id is None else 1)]
-        for t in threads:
-            t.start()
+            threads = [threading.Thread(target=worker, name="env-0", daemon=True)]
+            threads[0].start()
+        else:  # processes of their own, spawned (this process holds a Zenoh session: never forked)
+            procs, threads = start_children(specs, step_gate, board, side, shape)
 
         def resend() -> None:
             """A learner restarted from its checkpoint: what it lost goes to it again (same seq, same bytes)."""
@@ -612,10 +394,19 @@ def run(args: ServiceArgs) -> int:
                 if gate.pending():
                     confirm_phase()
                 if stop.is_set():
+                    step_gate.stop()
                     with shared.lock:
                         shared.lock.notify_all()
-        say(f"stopping: {shared.episodes_reported} episodes, {shared.steps} steps, "
-            f"{shared.transitions_sent} transitions sent, {shared.waits} waits for credit ({shared.wait_s:.1f} s), "
+        for i, proc in enumerate(procs):
+            proc.join(5.0)
+            if proc.is_alive():
+                proc.kill()
+                proc.join(5.0)
+            if proc.exitcode:
+                say(f"env worker {i} exited with code {proc.exitcode}")
+        waits, wait_s = step_gate.waits
+        say(f"stopping: {shared.episodes_reported} episodes, {step_gate.steps} steps, "
+            f"{shared.transitions_sent} transitions sent, {waits} waits for credit ({wait_s:.1f} s), "
             f"{sum(s.swaps for s in shared.slots.values())} weight swaps, dropped {shared.drops.snapshot()}")
         time.sleep(svc.linger_s)  # a closing session drops what is still queued: let it go out first
         token.undeclare()
@@ -624,28 +415,76 @@ def run(args: ServiceArgs) -> int:
     return 0
 
 
-class RewardTap(gym.Wrapper):
-    """Sums the env's own reward per role: the report's ``adversary_return`` is the task reward over the
-    adversary's steps (its training reward ``-V_P`` is its learner's to compute)."""
+class _Side:
+    """What this actor process does for its workers (:class:`services.actor.worker.ActorSide`): jobs from
+    :meth:`Shared.take_work`, batches and reports out (:func:`run`'s publishers), counts."""
 
-    def __init__(self, env: gym.Env) -> None:
-        super().__init__(env)
-        self.role = PROTAGONIST
-        self.returns = {PROTAGONIST: 0.0, ADVERSARY: 0.0}
+    def __init__(self, shared: Shared, stop: threading.Event, say: Callable[[str], None],
+                 fetch_tickets: Callable[[], int], send_batch: Callable[[TransitionBatch], None],
+                 report: Callable[[bytes], None], limits: Any) -> None:
+        self.shared, self.stop, self._say, self.fetch_tickets = shared, stop, say, fetch_tickets
+        self.actor_id = shared.actor_id
+        self.limits = limits
+        self.send_batch, self.report = send_batch, report
 
-    def step(self, action: Any) -> Any:
-        out = self.env.step(action)
-        self.returns[self.role] += float(out[1])
-        return out
+    def take_work(self) -> Job | None:
+        shared = self.shared
+        while not self.stop.is_set():
+            with shared.lock:
+                work = shared.take_work(self.stop)
+                if work is None:
+                    return None
+                if not isinstance(work, NeedIds):
+                    episode_id = shared.next_episode
+                    shared.next_episode += 1
+            if isinstance(work, NeedIds):
+                if self.fetch_tickets() <= 0:
+                    self.stop.wait(0.05)  # not handed out yet (or the announcement ran ahead of it)
+                continue
+            if isinstance(work, EvalJob):
+                return dataclasses.replace(work, episode_id=episode_id)
+            (iteration, phase), ticket_id = work
+            # the episode is known by its ticket: only this actor has it
+            return TrainJob(iteration, phase, episode_id if ticket_id is None else ticket_id)
+        return None
+
+    def count(self, name: str, n: int = 1) -> None:
+        shared = self.shared
+        if name.startswith("drop:"):
+            shared.drops.add(name.removeprefix("drop:"), n)
+            return
+        with shared.lock:
+            if name == "abandoned":
+                shared.episodes_abandoned += n
+            elif name == "reported":
+                shared.episodes_reported += n
+            elif name == "eval":
+                shared.eval_episodes += n
+
+    def say(self, text: str) -> None:
+        self._say(text)
 
 
-def _handover(result: EpisodeResult) -> tuple[float, ...]:
-    """The report's hand-over state: where the protagonist took over (or the adversary ended the task)."""
-    return () if result.handover is None else tuple(float(x) for x in np.asarray(result.handover).ravel())
+class _LocalHost:
+    """The host of a worker thread in this process: the process's own weight slots."""
 
+    def __init__(self, side: _Side, slots: dict[str, PolicySlot], gate: StepGate, seed: int) -> None:
+        self.side, self.slots, self.gate, self.seed = side, slots, gate, seed
+        self.take_work, self.send_batch = side.take_work, side.send_batch
+        self.count, self.say = side.count, side.say
+        self.limits = side.limits
+        for role, slot in slots.items():
+            slot.refresh(seed)
+            gate.using(0, role, slot.version)
 
-def _done(shared: Shared) -> bool:
-    return shared.phase is not None and shared.phase.phase == "done"
+    def report(self, report: EpisodeReport) -> None:
+        self.side.report(encode(report, self.limits))
+        self.count("eval" if report.is_eval else "reported")
+
+    def refresh(self, role: str) -> None:
+        slot = self.slots[role]
+        if slot.pending is not None and slot.pending.version > slot.version and slot.refresh(self.seed):
+            self.gate.using(0, role, slot.version)
 
 
 def _ready(shared: Shared, roles: list[str]) -> bool:
