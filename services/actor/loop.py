@@ -73,7 +73,8 @@ SERVICE = "actor"
 
 @dataclass
 class Shared:
-    """State shared by the env threads and the subscribers of one actor process."""
+    """State shared by the env workers (their threads here: a worker process's pump) and the subscribers of
+    one actor process."""
 
     actor_id: str
     gate: StepGate
