@@ -1,13 +1,20 @@
-"""Transport benchmark of the service (not a test): ``python bench/transport.py [--actors 2]``.
+"""Transport benchmark of the service (not a test): ``python bench/transport.py [--quick] [--actors 2,4]``.
 
 1. **transitions/s into one learner**: this process publishes transition batches (as an actor would,
    tagged with the other role's phase so the learner only ingests) to a real ``learner_protagonist``
    process, until its status shows it ingested them all.
-2. **actor loop overhead over the bare env step**: real actor processes, free-running (this process
-   plays coordinator and learners: it announces the phase with no credits and serves weights), their
-   steps/s from their status, against ``env.step`` + numpy inference in a bare loop here.
-3. **weight propagation latency**: this process publishes a new protagonist version and polls every
-   actor's status until all act with it (publish -> in use at every actor; includes one status query).
+2. **actor loop overhead over the bare env step**: this process plays coordinator and learners (it
+   announces the phase, with credits that let chosen actors run free and hold the others, and serves
+   weights). One real actor process runs alone, against ``env.step`` + numpy inference + the action map
+   in a bare loop here (every actor held), in alternating windows: steps per second, and steps per CPU
+   second (the actor's whole process, its Zenoh threads included; the bare loop's thread), which other
+   jobs on a shared machine do not move as they move wall-clock rates. Printed last of this part:
+   ``actor_loop_overhead_pct: X`` (CPU time a step, over the bare loop's).
+3. **one actor host, 1 worker against 2**: steps/s of an actor with ``envs_per_actor`` 1 and of one with
+   2 (two worker processes), each running alone.
+4. **weight propagation latency**, with each count of ``--actors`` running: this process publishes a new
+   protagonist version and polls every running actor's status until all act with it (publish -> in use
+   at every worker of every actor; includes one status query); median, p99 and max.
 
 Everything on 127.0.0.1, through an in-process Zenoh router, in the open mode (``service.insecure``: the
 benchmark's own router has no access control). ``--quick`` (under a minute) takes fewer batches, shorter
