@@ -266,7 +266,7 @@ def run(args: ServiceArgs) -> int:
                           "batches_sent": shared.batches_sent, "batches_retained": retain.held(),
                           "batches_resent": retain.resent, "retain_overflow": retain.overflow,
                           "learner_restarts_seen": retain.restarts_seen,
-                          "weight_swaps": sum(s.swaps for s in shared.slots.values()),
+                          "weight_swaps": step_gate.swaps,
                           # the version every worker acts with (the oldest in use)
                           "protagonist_version": step_gate.in_use(PROTAGONIST),
                           "adversary_version": step_gate.in_use(ADVERSARY),
@@ -408,7 +408,7 @@ def run(args: ServiceArgs) -> int:
         waits, wait_s = step_gate.waits
         say(f"stopping: {shared.episodes_reported} episodes, {step_gate.steps} steps, "
             f"{shared.transitions_sent} transitions sent, {waits} waits for credit ({wait_s:.1f} s), "
-            f"{sum(s.swaps for s in shared.slots.values())} weight swaps, dropped {shared.drops.snapshot()}")
+            f"{step_gate.swaps} weight swaps, dropped {shared.drops.snapshot()}")
         time.sleep(svc.linger_s)  # a closing session drops what is still queued: let it go out first
         token.undeclare()
         if hw_token is not None:

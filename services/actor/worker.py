@@ -40,9 +40,10 @@ from common.sac.numpy_policy import NumpyPolicy
 
 ROLES: Final = (PROTAGONIST, ADVERSARY)
 
-# The StepGate's shared array: int64 slots, then three per worker (its steps, its policy versions in use)
+# The StepGate's shared array: int64 slots, then four per worker (its steps, its policy versions in use,
+# its weight swaps)
 _VERSION, _CREDIT, _PHASE, _ITERATION, _STOP, _WAITS, _WAIT_US, _FIXED = range(8)
-_PER_WORKER: Final = 3
+_PER_WORKER: Final = 4
 _NO_CREDIT_LIMIT: Final = -1
 _NO_PHASE: Final = -1
 _TRAINING: Final = frozenset(("adversary", "protagonist"))
@@ -107,9 +108,18 @@ class StepGate:
         k = 1 + ROLES.index(role)
         return min(int(self.array[_FIXED + _PER_WORKER * i + k]) for i in range(self.n_workers))
 
+    @property
+    def swaps(self) -> int:
+        """Weight versions the workers swapped in (the first of each role included)."""
+        return sum(int(self.array[_FIXED + _PER_WORKER * i + 3]) for i in range(self.n_workers))
+
     # --- a worker's side -----------------------------------------------------------------------------
     def using(self, worker: int, role: str, version: int) -> None:
-        self.array[_FIXED + _PER_WORKER * worker + 1 + ROLES.index(role)] = version
+        """Worker ``worker`` now acts with ``version`` of ``role``'s policy."""
+        a, base = self.array, _FIXED + _PER_WORKER * worker
+        if version > a[base + 1 + ROLES.index(role)]:
+            a[base + 1 + ROLES.index(role)] = version
+            a[base + 3] += 1
 
     def steps_of(self, worker: int) -> Steps:
         return Steps(self, worker)
