@@ -148,6 +148,12 @@ class ServiceConfig:
         nothing it had ingested (services/actor/retain.py). 0: keep none. A batch pushed out before it was
         durable is counted in the actor's status (``retain_overflow``): make it larger than the batches
         sent between two checkpoints (``checkpoint_every_updates``).
+    resend_after_s:
+        An actor sends a retained batch again when its learner's status shows it has not received it
+        this long after it was (last) sent: a batch lost in transit (a router outage, a partition) with no
+        learner restart (docs/protocol.md section 9). Make it well above ``status_every_s`` and the
+        learner's usual ingest delay (a batch still on its way is then a counted ``duplicate``, harmless).
+        0: only after a learner restart.
     max_restarts:
         How many times ``arl run`` starts again a service process that died (non-zero exit or a signal)
         before the run finished, per process; 0: never (the run goes on without it, or stops).
@@ -189,6 +195,7 @@ class ServiceConfig:
     checkpoint_every_updates: int = 5000
     checkpoint_replay: bool = True
     retain_batches: int = 1024
+    resend_after_s: float = 5.0
     max_restarts: int = 3
     batch_transitions: int = 256
     status_every_s: float = 0.1
@@ -226,6 +233,9 @@ class ServiceConfig:
         for name in ("ticket_lease_s", "learner_stall_s"):
             if not getattr(self, name) > 0:
                 errors.append(f"{name}: must be positive (seconds), got {getattr(self, name)}")
+        if self.resend_after_s != 0 and not self.resend_after_s > self.status_every_s:
+            errors.append(f"resend_after_s: must be 0 (off) or above status_every_s ({self.status_every_s}), "
+                          f"got {self.resend_after_s}")
         if self.linger_s < 0:
             errors.append(f"linger_s: must be 0 or more, got {self.linger_s}")
         if not 4096 <= self.max_message_bytes <= DEFAULT_LIMITS.max_message_bytes:

@@ -16,6 +16,7 @@ its reason in the service's ``status.dropped`` (docs/protocol.md section 7):
 
 from __future__ import annotations
 
+import bisect
 import hashlib
 import threading
 from collections.abc import Iterable, Mapping, Sequence
@@ -27,6 +28,11 @@ MAX_SEQ_JUMP: Final = 10_000
 """Largest ``seq`` step ahead believed without asking the coordinator (~15 min of 10 Hz heartbeats)."""
 MAX_SUSPECTS: Final = 64
 """Announcements held for confirmation at once; more are dropped at once (``seq_jump``)."""
+RECEIVED_ACTORS: Final = 1024
+"""Most actors (the latest to send) a learner's ``info.received`` lists: an actor absent from a shorter
+list has had nothing ingested."""
+RECEIVED_RANGES: Final = 16
+"""Most holes (ranges of seqs) of one actor's stream ``info.received`` lists (the lowest first)."""
 
 
 def mlp_shapes(dims: Sequence[int]) -> dict[str, tuple[int, ...]]:
@@ -139,16 +145,19 @@ class SeqSeen:
     issue #10 case 7, tests/test_attacks.py).
 
     Each actor process is a stream of its own, its epoch (``seq >> SEQ_EPOCH_SHIFT``, messages.seq_start):
-    :meth:`holes` and :meth:`watermarks` are per stream, so an actor restarted under the same id starts a
-    new one instead of looking like a replay of the old. The whole record is checkpointed with the
-    learner (:meth:`to_json`), so a batch an actor sends again after a learner restart is still a
-    duplicate if the checkpoint holds it.
+    :meth:`holes`, :meth:`watermarks` and :meth:`received` are per stream, so an actor restarted under the
+    same id starts a new one instead of looking like a replay of the old. Each stream keeps its holes as
+    sorted ranges (``[lo, hi]``, inclusive), split as seqs fill them: what :meth:`received` reports, so an
+    actor can send a batch lost in transit again (services/actor/retain.py). The whole record is
+    checkpointed with the learner (:meth:`to_json`), so a batch an actor sends again after a learner
+    restart is still a duplicate if the checkpoint holds it.
     """
 
     def __init__(self) -> None:
         self.seen: dict[str, dict[int, set[bytes]]] = {}
         self._top: dict[tuple[str, int], int] = {}
-        self._prefix: dict[tuple[str, int], int] = {}
+        self._gaps: dict[tuple[str, int], list[list[int]]] = {}  # per stream, its holes as sorted ranges
+        self._newest: dict[str, int] = {}  # per actor, its newest epoch; the actor with the latest new seq last
         self._holes = 0  # kept as seqs arrive: read per ingested batch, so no scan
 
     def first_time(self, actor_id: str, seq: int, data: bytes) -> bool:
@@ -163,8 +172,26 @@ class SeqSeen:
             epoch = seq >> SEQ_EPOCH_SHIFT
             stream = (actor_id, epoch)
             top = self._top.get(stream, (epoch << SEQ_EPOCH_SHIFT) - 1)
-            self._holes += seq - top - 1 if seq > top else -1  # new holes below it, or one filled
-            self._top[stream] = max(seq, top)
+            gaps = self._gaps.setdefault(stream, [])
+            if seq > top:  # new holes below it (one range), if it skipped any
+                self._holes += seq - top - 1
+                if seq > top + 1:
+                    gaps.append([top + 1, seq - 1])
+                self._top[stream] = seq
+            else:  # it fills one hole: shrink, split or drop its range
+                self._holes -= 1
+                i = bisect.bisect_right(gaps, seq, key=lambda g: g[0]) - 1
+                lo, hi = gaps[i]
+                if lo == hi:
+                    del gaps[i]
+                elif seq == lo:
+                    gaps[i] = [lo + 1, hi]
+                elif seq == hi:
+                    gaps[i] = [lo, hi - 1]
+                else:
+                    gaps[i:i + 1] = [[lo, seq - 1], [seq + 1, hi]]
+            newest = max(epoch, self._newest.pop(actor_id, epoch))
+            self._newest[actor_id] = newest  # (moved last: the latest to send a new seq)
         digests.add(digest)
         return True
 
@@ -175,17 +202,24 @@ class SeqSeen:
     def watermarks(self) -> dict[str, int]:
         """Per actor, in its newest stream, the highest seq with every seq of the stream up to it seen
         (one below the stream's first seq when not even that one was)."""
-        newest: dict[str, int] = {}
-        for actor, epoch in self._top:
-            newest[actor] = max(epoch, newest.get(actor, epoch))
         out = {}
-        for actor, epoch in newest.items():
+        for actor, epoch in list(self._newest.items()):
             stream = (actor, epoch)
-            w = self._prefix.get(stream, (epoch << SEQ_EPOCH_SHIFT) - 1)
-            seen = self.seen[actor]
-            while w + 1 in seen:
-                w += 1
-            self._prefix[stream] = out[actor] = w
+            gaps = self._gaps.get(stream, [])
+            out[actor] = gaps[0][0] - 1 if gaps else self._top[stream]
+        return out
+
+    def received(self, max_actors: int = RECEIVED_ACTORS, max_ranges: int = RECEIVED_RANGES
+                 ) -> dict[str, dict[str, Any]]:
+        """What a learner's status says it holds (``info.received``, docs/protocol.md section 9): per actor
+        (the ``max_actors`` latest to send a new seq), in its newest stream, the highest seq seen
+        (``top``) and its first ``max_ranges`` holes as a flat list ``[lo, hi, lo, hi, ...]``
+        (``missing``). Safe to call from another thread than the one that adds (it reads copies)."""
+        out: dict[str, dict[str, Any]] = {}
+        for actor, epoch in list(self._newest.items())[-max_actors:]:
+            stream = (actor, epoch)
+            gaps = list(self._gaps.get(stream, ()))[:max_ranges]
+            out[actor] = {"top": self._top[stream], "missing": [s for g in gaps for s in tuple(g)]}
         return out
 
     def to_json(self) -> dict[str, dict[str, list[str]]]:

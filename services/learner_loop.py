@@ -169,7 +169,10 @@ def run(args: ServiceArgs, role: str) -> int:
                                 # per actor, the last batch seq its newest checkpoint set holds (with every
                                 # one before it): actors keep what is above it, and send it again when the
                                 # incarnation changes (services/actor/retain.py)
-                                **({"durable": dict(durable)} if svc.checkpoint_replay else {})})
+                                **({"durable": dict(durable)} if svc.checkpoint_replay else {}),
+                                # per actor, its newest seq and the holes below it: actors send again a
+                                # batch lost in transit (services/actor/retain.py)
+                                "received": replays.received()})
 
         def on_status_query(query: zenoh.Query) -> None:
             query.reply(keys.status(service, pid), encode(status(), shape.limits))

@@ -1,4 +1,5 @@
-"""An actor's retain buffer: trims what its learner's checkpoint holds, resends the rest after a restart."""
+"""An actor's retain buffer: trims what its learner's checkpoint holds, resends the rest after a restart, and
+resends what its learner shows it never received (lost in transit)."""
 
 from __future__ import annotations
 
@@ -77,3 +78,114 @@ def test_a_restarted_actor_is_a_new_stream_not_a_replay() -> None:
     assert seen.watermarks() == {"a0": second} and seen.holes() == 0
     seen.first_time("a0", second + 2, b"z")
     assert seen.watermarks() == {"a0": second} and seen.holes() == 1
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def test_received_reports_the_newest_stream_its_top_and_its_holes_as_ranges() -> None:
+    seen = SeqSeen()
+    for seq in (0, 1, 5, 6, 9):
+        seen.first_time("a0", seq, b"%d" % seq)
+    assert seen.received() == {"a0": {"top": 9, "missing": [2, 4, 7, 8]}} and seen.holes() == 5
+    seen.first_time("a0", 3, b"3")  # splits 2..4
+    seen.first_time("a0", 8, b"8")  # shrinks 7..8
+    assert seen.received()["a0"]["missing"] == [2, 2, 4, 4, 7, 7] and seen.holes() == 3
+    for seq in (2, 4, 7):
+        seen.first_time("a0", seq, b"%d" % seq)
+    assert seen.received() == {"a0": {"top": 9, "missing": []}} and seen.holes() == 0
+    assert seen.watermarks() == {"a0": 9}
+    for seq in range(10, 60, 2):  # 24 holes: only the lowest RECEIVED_RANGES are listed
+        seen.first_time("a0", seq, b"%d" % seq)
+    assert seen.received(max_ranges=16)["a0"]["missing"][:4] == [11, 11, 13, 13]
+    assert len(seen.received(max_ranges=16)["a0"]["missing"]) == 32
+    seen.first_time("b", 0, b"b")
+    assert list(seen.received(max_actors=1)) == ["b"]  # the latest to send a new seq
+    again = SeqSeen.from_json(seen.to_json())  # a restarted learner reports the same
+    assert again.received() == seen.received() and again.holes() == seen.holes()
+
+
+def received(top: int, *missing: int, queue: int = 0) -> tuple[dict[str, object], dict[str, object]]:
+    info = {"incarnation": "one", "durable": {"a0": -1}, "received": {"a0": {"top": top, "missing": list(missing)}}}
+    return info, {"queue": queue}
+
+
+def test_a_batch_lost_in_transit_is_resent_once_it_is_older_than_the_bound_and_not_again_before() -> None:
+    clock = Clock()
+    r = Retain("a0", capacity=100, resend_after_s=5.0, clock=clock)
+    for seq in range(6):
+        r.sent("protagonist", seq, b"p%d" % seq)
+    r.learner_status("protagonist", *received(5, 2, 3))
+    assert r.take_missing() == []  # 2 and 3 are missing, but only just sent
+    clock.now = 5.0
+    r.learner_status("protagonist", *received(5, 2, 3))
+    assert r.take_missing() == [("protagonist", b"p2"), ("protagonist", b"p3")]
+    clock.now = 7.0
+    r.learner_status("protagonist", *received(5, 2, 3))  # the resent ones are still on their way
+    assert r.take_missing() == []
+    clock.now = 10.0
+    r.learner_status("protagonist", *received(5, 3, 3))  # 2 arrived, 3 was lost again
+    assert r.take_missing() == [("protagonist", b"p3")] and r.resent_missing == 3
+    assert r.take_pending() == [] and r.resent == 0  # no restart: nothing else goes again
+
+
+def test_a_batch_above_the_learners_newest_is_resent_only_while_its_inbox_is_empty() -> None:
+    clock = Clock()
+    r = Retain("a0", capacity=100, resend_after_s=5.0, clock=clock)
+    for seq in range(4):
+        r.sent("protagonist", seq, b"p%d" % seq)
+    clock.now = 6.0
+    r.learner_status("protagonist", *received(1, queue=3))  # 2, 3 may be waiting in its inbox
+    assert r.take_missing() == []
+    r.learner_status("protagonist", *received(1, queue=0))  # they are not: lost
+    assert r.take_missing() == [("protagonist", b"p2"), ("protagonist", b"p3")]
+    info, counters = received(1)
+    info["received"] = {}  # a learner that ingested nothing of this actor (a short list: it is not cut)
+    clock.now = 12.0
+    r.learner_status("protagonist", info, counters)
+    assert [p for _, p in r.take_missing()] == [b"p0", b"p1", b"p2", b"p3"]
+
+
+def test_a_resend_needs_a_sound_received_entry_and_is_off_at_zero() -> None:
+    clock = Clock()
+    r = Retain("a0", capacity=100, resend_after_s=5.0, clock=clock)
+    for seq in range(4):
+        r.sent("protagonist", seq, b"p%d" % seq)
+    clock.now = 6.0
+    info, counters = received(3, 1, 1)
+    for bad in ({"a0": {"top": 3, "missing": [1]}}, {"a0": {"top": 3, "missing": [2, 1]}},
+                {"a0": {"top": 3, "missing": [1, 3]}}, {"a0": {"top": True, "missing": []}},
+                {"a0": {"top": 3, "missing": [0, 1, 1, 2]}}, {"a0": [3]}, [1, 2],
+                {f"x{i}": {"top": 0, "missing": []} for i in range(1024)}):  # a cut list without a0: unknown
+        r.learner_status("protagonist", {**info, "received": bad}, counters)
+    assert r.take_missing() == [] and r.held() == 4
+    r.learner_status("protagonist", info, counters)
+    assert r.take_missing() == [("protagonist", b"p1")]
+    off = Retain("a0", capacity=100, resend_after_s=0.0, clock=clock)
+    off.sent("protagonist", 0, b"p0")
+    clock.now = 100.0
+    off.learner_status("protagonist", *received(-1))
+    assert off.take_missing() == [] and off.held() == 1
+
+
+def test_without_replay_checkpoints_the_received_watermark_trims() -> None:
+    r = Retain("a0", capacity=100)
+    for seq in range(6):
+        r.sent("protagonist", seq, b"p%d" % seq)
+    r.learner_status("protagonist", {"incarnation": "one", "received": {"a0": {"top": 5, "missing": [3, 3]}}})
+    assert r.held() == 3  # 0..2 are ingested (every one up to 2); 3 is missing, 4 and 5 wait above it
+
+
+def test_resend_after_s_is_validated() -> None:
+    from common.service_config import ServiceConfig
+
+    assert not [e for e in ServiceConfig().validate() if "resend_after_s" in e]
+    for bad in (-1.0, 0.05, float("nan")):
+        errors = ServiceConfig(resend_after_s=bad).validate()
+        assert any(e.startswith("resend_after_s: must be 0 (off) or above status_every_s") for e in errors), bad
+    assert not [e for e in ServiceConfig(resend_after_s=0.0).validate() if "resend_after_s" in e]

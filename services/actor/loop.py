@@ -320,7 +320,8 @@ def run(args: ServiceArgs) -> int:
                           "credit_waits": shared.waits,
                           "credit_wait_s": shared.wait_s, "transitions_sent": shared.transitions_sent,
                           "batches_sent": shared.batches_sent, "batches_retained": retain.held(),
-                          "batches_resent": retain.resent, "retain_overflow": retain.overflow,
+                          "batches_resent": retain.resent, "batches_resent_missing": retain.resent_missing,
+                          "retain_overflow": retain.overflow,
                           "learner_restarts_seen": retain.restarts_seen,
                           "weight_swaps": sum(s.swaps for s in shared.slots.values()),
                           "protagonist_version": shared.slots[PROTAGONIST].version,
@@ -337,7 +338,7 @@ def run(args: ServiceArgs) -> int:
         def on_status_query(query: zenoh.Query) -> None:
             query.reply(keys.status(SERVICE, actor_id), encode(status(), shape.limits))
 
-        retain = Retain(actor_id, svc.retain_batches)
+        retain = Retain(actor_id, svc.retain_batches, svc.resend_after_s)
 
         def on_learner_status(sample: zenoh.Sample) -> None:
             msg = decode_or_drop(sample.payload.to_bytes(), shape, Status, shared.drops)
@@ -348,7 +349,7 @@ def run(args: ServiceArgs) -> int:
                     or str(sample.key_expr) != keys.status(msg.service, msg.process_id)):
                 shared.drops.add("wrong_key")
                 return
-            retain.learner_status(role, msg.info)
+            retain.learner_status(role, msg.info, msg.counters)
 
         session.declare_subscriber(keys.phase, on_phase)
         for role in roles_needed:
@@ -597,13 +598,18 @@ def run(args: ServiceArgs) -> int:
             t.start()
 
         def resend() -> None:
-            """A learner restarted from its checkpoint: what it lost goes to it again (same seq, same bytes)."""
-            again = retain.take_pending()
-            if again:
+            """A learner restarted from its checkpoint, or shows batches it never received (lost in transit):
+            they go to it again (same seq, same bytes)."""
+            again, missing = retain.take_pending(), retain.take_missing()
+            if again or missing:
                 with send_lock:
-                    for role, payload in again:
+                    for role, payload in again + missing:
                         publishers[role].put(payload)
+            if again:
                 say(f"sent {len(again)} batches again: a learner restarted from its checkpoint")
+            if missing:
+                say(f"resent {len(missing)} batches lost in transit: their learner had not received them "
+                    f"{svc.resend_after_s:g} s after they were sent")
 
         for t in threads:
             while t.is_alive():
