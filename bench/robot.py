@@ -37,7 +37,7 @@ from common.robot_protocol import EStop, encode_robot  # noqa: E402
 from common.safety import SafetyLayer  # noqa: E402
 from common.service_config import RobotConfig  # noqa: E402
 from services.launch import query_status  # noqa: E402
-from tests.test_robot import Rig, _hardware_env  # noqa: E402
+from services.robot_sim.rig import Rig, hardware_env  # noqa: E402
 
 
 def _pct(values: list[float]) -> str:
@@ -51,7 +51,7 @@ def jitter(seconds: float) -> None:
         session = rig.session("hardware_actor")
         observer = rig.session("observer")
         try:
-            env = _hardware_env(rig, session, threading.Event(), [])
+            env = hardware_env(rig, session, threading.Event(), [])
             rng = np.random.default_rng(0)
             steps = 0
             t_end = time.monotonic() + seconds
@@ -81,7 +81,7 @@ def link_loss(repeats: int) -> None:
             rig = Rig(Path(tmp), auto_confirm_s=0.05, stale_state_s=0.3)
             session = rig.session("hardware_actor")
             try:
-                env = _hardware_env(rig, session, threading.Event(), [])
+                env = hardware_env(rig, session, threading.Event(), [])
                 env.reset(seed=k)
                 for _ in range(3):
                     env.step(np.zeros(7))
@@ -109,7 +109,7 @@ def estop(repeats: int) -> None:
         other = rig.session("observer")
         operator = rig.session("operator")
         try:
-            env = _hardware_env(rig, session, threading.Event(), [])
+            env = hardware_env(rig, session, threading.Event(), [])
             for k in range(repeats):
                 env.reset(seed=k)
                 for _ in range(2):

@@ -3,16 +3,20 @@
 from __future__ import annotations
 
 import json
-import re
 import signal
 from pathlib import Path
 
-import numpy as np
-
 from common.checkpoint_set import latest_set
 from common.messages import Status
-from common.sac.arrays import load_npz
-from tests.test_service import check_complete_run, learner_counters, metrics, run_and_kill, transitions_sent
+from tests.test_service import (
+    SMOKE,
+    check_complete_run,
+    check_replay_exactly_once,
+    metrics,
+    resent,
+    run_and_kill,
+    run_with_router_restart,
+)
 
 
 def test_a_learner_killed_mid_phase_is_restarted_and_its_replay_holds_every_transition_once(tmp_path: Path) -> None:
@@ -36,24 +40,8 @@ def test_a_learner_killed_mid_phase_is_restarted_and_its_replay_holds_every_tran
     events = [m["event"] for m in left]
     assert events[:3] == ["join", "leave", "join"], events  # the restart is in the run's metrics
     # Exactly once: every transition any actor sent is in its learner's replay, none twice.
-    sent = {"protagonist": 0, "adversary": 0}
-    resent = 0
-    for log in (tmp_path / "logs").glob("actor-*.log"):
-        text = log.read_text()
-        resent += sum(int(n) for n in re.findall(r"sent (\d+) batches again", text))
-    assert resent > 0, "no actor sent anything again: the kill lost nothing to recover"
-    for role in sent:
-        counters = learner_counters(tmp_path, role)
-        found = latest_set(tmp_path / "checkpoints" / role)
-        assert found is not None
-        replay = load_npz(found.file("replay.npz"))
-        rows = np.concatenate([replay["obs"], replay["actions"], replay["next_obs"]], axis=1)
-        assert len(np.unique(rows, axis=0)) == len(rows), f"{role}: a transition is in the replay twice"
-        assert len(rows) == counters["ingested"], role
-        assert counters["seq_gaps"] == 0, role
-        sent[role] = len(rows)
-    assert sum(sent.values()) == transitions_sent(tmp_path)
-
+    assert resent(tmp_path, "restart") > 0, "no actor sent anything again: the kill lost nothing to recover"
+    check_replay_exactly_once(tmp_path)
 
 def test_the_coordinator_state_never_counts_a_metrics_line_a_crash_lost(tmp_path: Path) -> None:
     """The state file is written only after the metrics lines it counts are flushed, and records how far
@@ -71,3 +59,20 @@ def test_the_coordinator_state_never_counts_a_metrics_line_a_crash_lost(tmp_path
         metrics.write('{"kind": "episode", "counted": true, "after": "the state"}\n')
     _truncate_metrics(path, json.loads(state.read_text())["metrics_bytes"])
     assert path.read_text().splitlines() == ['{"kind": "episode", "counted": true}']
+
+
+def test_a_router_outage_mid_phase_loses_no_transition(tmp_path: Path) -> None:
+    """The router SIGKILLed mid-phase and started again 2 s later, with no learner restart: the counts are
+    exact, and every transition any actor sent is in its learner's replay exactly once, no seq gap left.
+    Batches in flight when the router dies are lost in transit (not every run: the actors mostly wait for
+    credit, which stops with the announcements); their learners' status shows the holes
+    (``info.received``) and the actors send them again (``resent N batches lost in transit``, counted in
+    the figure this prints; the rule itself: tests/test_retain.py)."""
+    proc = run_with_router_restart(tmp_path, SMOKE, ["arl.iterations=2", "arl.adversary_episodes=60",
+                                                     "arl.protagonist_episodes=60", "service.max_lag_steps=2000"],
+                                   20, outage_s=2.0, phases=("adversary", "protagonist"))
+    summary = check_complete_run(tmp_path, proc, tickets=False)  # a ticket given up in the flap may run twice
+    assert summary["episodes"]["duplicates"] == 0
+    assert resent(tmp_path, "restart") == 0  # no learner restarted: any resend is of a batch lost in transit
+    sizes = check_replay_exactly_once(tmp_path)
+    print(f"router outage: {resent(tmp_path, 'lost')} batches resent, replay {sizes}")

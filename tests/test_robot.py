@@ -16,13 +16,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
-import zenoh
 
-from common.credentials import make_credentials
-from common.keys import RunKeys
 from common.kinematics import ArmKinematics
-from common.messages import DecodeError, DropCounter, EncodeError
+from common.messages import DecodeError, EncodeError
 from common.robot_protocol import (
     EStop,
     JointCommand,
@@ -32,15 +28,11 @@ from common.robot_protocol import (
     encode_robot,
 )
 from common.safety import SafetyLayer
-from common.service_config import RobotConfig, ServiceRunConfig, load_service_config
-from common.zenoh_session import open_session
-from services.actor.hardware import HardwareEnv, RobotLink
-from tests.conftest import free_port
+from common.service_config import RobotConfig, load_service_config
+from services.robot_sim.rig import ROBOT, Rig, hardware_env
 
 ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "robot-smoke.yaml"
-RUN = "robot-test"
-ROBOT = "iiwa-test"
 
 
 # --- the protocol ---------------------------------------------------------------------------------------------
@@ -118,61 +110,6 @@ def _env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
 
 
-class Rig:
-    """A secure router, the simulated robot (a process), and the run's config, on 127.0.0.1."""
-
-    def __init__(self, tmp: Path, **robot: object) -> None:
-        self.tmp = tmp
-        self.port = free_port()
-        self.endpoint = f"tcp/127.0.0.1:{self.port}"
-        self.creds = make_credentials(tmp / "credentials")
-        cfg = yaml.safe_load(SMOKE.read_text())
-        cfg["service"].update(run_id=RUN, credentials=str(self.creds), router_port=self.port)
-        cfg["service"]["robot"].update(robot_id=ROBOT, **robot)
-        self.config_path = tmp / "config.yaml"
-        self.config_path.write_text(yaml.safe_dump(cfg))
-        self.cfg: ServiceRunConfig = load_service_config(self.config_path)
-        self.keys = RunKeys(RUN)
-        self.router = subprocess.Popen([sys.executable, "-m", "services.router", "--listen", self.endpoint,
-                                        "--config", str(self.config_path)], cwd=ROOT, env=_env(),
-                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        self._wait_router()
-        self.robot_log = tmp / "robot.log"
-        self.robot = self._start_robot()
-
-    def _wait_router(self) -> None:
-        assert self.router.stdout is not None
-        deadline = time.monotonic() + 30
-        while time.monotonic() < deadline:
-            line = self.router.stdout.readline()
-            if line.startswith("router: "):
-                return
-        raise AssertionError("the router did not come up")
-
-    def _start_robot(self) -> subprocess.Popen[bytes]:
-        log = self.robot_log.open("ab")
-        return subprocess.Popen([sys.executable, "-m", "services.robot_sim", "--config", str(self.config_path),
-                                 "--connect", self.endpoint, "--run-dir", str(self.tmp)],
-                                cwd=ROOT, env=_env(), stdout=log, stderr=subprocess.STDOUT)
-
-    def session(self, principal: str) -> zenoh.Session:
-        return open_session(self.cfg.service.zenoh_client([self.endpoint], principal))
-
-    def log(self) -> str:
-        return self.robot_log.read_text()
-
-    def close(self) -> None:
-        for proc in (self.robot, self.router):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-        for proc in (self.robot, self.router):
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=5)
-
-
 @pytest.fixture
 def rig(tmp_path: Path) -> Iterator[Rig]:
     r = Rig(tmp_path, auto_confirm_s=0.05, stale_state_s=0.3)
@@ -182,21 +119,12 @@ def rig(tmp_path: Path) -> Iterator[Rig]:
         r.close()
 
 
-def _hardware_env(rig: Rig, session: zenoh.Session, stop: threading.Event, lines: list[str]) -> HardwareEnv:
-    link = RobotLink(session, rig.keys, ROBOT, DropCounter())
-    deadline = time.monotonic() + 30
-    while link.status is None and time.monotonic() < deadline:
-        time.sleep(0.05)  # the driver is up and its status reaches us
-    assert link.status is not None, rig.log()
-    return HardwareEnv(link, rig.cfg.service.robot, rig.cfg.env.kwargs, stop, lines.append)
-
-
 def test_watchdog_both_ways_and_the_robot_holds_within_a_period_when_the_router_dies(rig: Rig) -> None:
     stop = threading.Event()
     lines: list[str] = []
     session = rig.session("hardware_actor")
     try:
-        env = _hardware_env(rig, session, stop, lines)
+        env = hardware_env(rig, session, stop, lines)
         _, info = env.reset(seed=0)
         assert info["start"].startswith("train/")
         # Driver's watchdog: a few commands, then silence -> it holds
@@ -237,7 +165,7 @@ def test_estop_is_latched_until_the_operator_releases_it(rig: Rig) -> None:
     session = rig.session("hardware_actor")
     operator = rig.session("operator")
     try:
-        env = _hardware_env(rig, session, stop, lines)
+        env = hardware_env(rig, session, stop, lines)
         env.reset(seed=0)
         cli = [sys.executable, "-m", "common.cli", "estop", str(rig.config_path), "--connect", rig.endpoint]
         engaged = subprocess.run([*cli, "--reason", "test"], cwd=ROOT, env=_env(), capture_output=True, text=True,
@@ -278,7 +206,7 @@ def test_nan_and_huge_actions_are_stopped_or_clamped_and_counted(rig: Rig) -> No
     lines: list[str] = []
     session = rig.session("hardware_actor")
     try:
-        env = _hardware_env(rig, session, stop, lines)
+        env = hardware_env(rig, session, stop, lines)
         obs, _ = env.reset(seed=0)
         obs2, *_ = env.step(np.full(7, 1e9))
         assert env.safety.counts["step_clamped"] == 1
@@ -337,7 +265,7 @@ def test_operator_flow_end_to_end_through_the_consoles_interface(tmp_path: Path)
     asked: list[tuple[str, str, tuple[float, ...]]] = []
     shown: list[str] = []
     try:
-        env = _hardware_env(rig, session, stop, [])
+        env = hardware_env(rig, session, stop, [])
 
         def read(text: str) -> str:  # the person reads the prompt, does it, presses Enter
             st = env.link.state
@@ -439,3 +367,55 @@ def test_service_actors_may_be_zero_and_the_robot_section_is_checked() -> None:
     text = "\n".join(info.value.errors)
     for key in ("service.robot.hardware_actors", "service.robot.phases", "service.robot.workspace_low"):
         assert key in text, text
+
+
+def _check_robot_run(out: Path, proc: subprocess.CompletedProcess[str]) -> list[dict[str, object]]:
+    """A robot-smoke run completed with exact counts, and every transition any actor (the hardware one
+    too) sent is in its learner's replay once. Returns the counted episodes."""
+    from tests.test_service import check_replay_exactly_once
+
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["counts"] == {"0/adversary": 2, "0/protagonist": 4, "1/adversary": 2, "1/protagonist": 4}
+    counted = [m for m in (json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines())
+               if m["kind"] == "episode" and m["counted"]]
+    assert len(counted) == 12 and summary["episodes"]["duplicates"] == 0
+    check_replay_exactly_once(out)
+    return counted
+
+
+def test_a_router_killed_in_a_hardware_actors_phase_loses_nothing_it_collected(tmp_path: Path) -> None:
+    """The router SIGKILLed during a protagonist phase (the phase the hardware actor runs, on the simulated
+    robot) and started again 1.5 s later: the run completes with exact counts, and the replay holds every
+    transition the hardware actor (and the sim one) sent, once, no seq gap left -- what was lost in transit
+    was sent again once its learner's status showed it missing (the robot holding within a period when the
+    router dies mid-episode: test_watchdog_both_ways_and_the_robot_holds_within_a_period_when_the_router_dies)."""
+    from tests.test_service import resent, run_with_router_restart
+
+    out = tmp_path / "run"
+    proc = run_with_router_restart(out, SMOKE, [], 3, outage_s=1.5, phases=("protagonist",))
+    _check_robot_run(out, proc)
+    assert "transitions sent" in (out / "logs" / "hw-actor-0.log").read_text()
+    assert resent(out, "restart") == 0  # no learner restarted
+    left = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
+    assert any(m["kind"] == "membership" and m["event"] == "leave" and m["process_id"] == "hw-actor-0"
+               for m in left)  # the outage reached the hardware actor (its token flapped)
+
+
+def test_the_hardware_actors_episodes_survive_a_learner_restart(tmp_path: Path) -> None:
+    """The protagonist learner SIGKILLed once it has ingested hardware transitions (the hardware actor runs
+    protagonist episodes only), restarted by `arl run`: counts exact, and its replay holds each counted
+    hardware episode's transitions once (with every other transition sent)."""
+    from common.messages import Status
+    from tests.test_service import run_and_kill
+
+    def ready(st: Status) -> bool:
+        return "hw-actor-0" in st.info["ingested_by_actor"] and st.counters["ingested"] > 40
+
+    out = tmp_path / "run"
+    proc = run_and_kill(out, [], "learner_protagonist", ready, config=SMOKE)
+    counted = _check_robot_run(out, proc)
+    restarts = [json.loads(line) for line in (out / "restarts.jsonl").read_text().splitlines()]
+    assert [(r["service"], r["exit_code"]) for r in restarts] == [("learner_protagonist", -signal.SIGKILL)]
+    hardware = [e for e in counted if e["actor_kind"] == "hardware"]
+    assert hardware, "no hardware episode counted"

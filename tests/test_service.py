@@ -79,11 +79,35 @@ def current_checkpoint(out: Path, role: str) -> CheckpointSet:
 def transitions_sent(out: Path) -> int:
     """What the actors say they sent, from their last log line."""
     total = 0
-    for log in (out / "logs").glob("actor-*.log"):
+    for log in (out / "logs").glob("*actor-*.log"):  # (hardware actors' too)
         found = re.findall(r"(\d+) transitions sent", log.read_text())
         assert found, log
         total += int(found[-1])
     return total
+
+
+def check_replay_exactly_once(out: Path) -> dict[str, int]:
+    """Every transition any actor sent is in its learner's replay (the newest checkpoint set), none twice,
+    no seq gap left. Returns the replay's size per role."""
+    from common.sac.arrays import load_npz
+
+    sizes = {}
+    for role in ("protagonist", "adversary"):
+        counters = learner_counters(out, role)
+        replay = load_npz(current_checkpoint(out, role).file("replay.npz"))
+        rows = np.concatenate([replay["obs"], replay["actions"], replay["next_obs"]], axis=1)
+        assert len(np.unique(rows, axis=0)) == len(rows), f"{role}: a transition is in the replay twice"
+        assert len(rows) == counters["ingested"], role
+        assert counters["seq_gaps"] == 0, role
+        sizes[role] = len(rows)
+    assert sum(sizes.values()) == transitions_sent(out)
+    return sizes
+
+
+def resent(out: Path, why: str) -> int:
+    """Batches the actors sent again, from their logs: ``why`` is ``restart`` or ``lost``."""
+    pattern = r"sent (\d+) batches again: a learner restarted" if why == "restart" else r"resent (\d+) batches lost"
+    return sum(int(n) for log in (out / "logs").glob("*actor-*.log") for n in re.findall(pattern, log.read_text()))
 
 
 def check_complete_run(out: Path, proc: subprocess.CompletedProcess[str], tickets: bool = True,
@@ -253,11 +277,11 @@ def test_updates_per_transition_do_not_depend_on_the_number_of_actors(tmp_path: 
 
 
 @pytest.mark.slow
-def run_and_kill(out: Path, overrides: list[str], service: str,
-                 ready: Callable[[Status], bool]) -> subprocess.CompletedProcess[str]:
-    """``arl run`` of the smoke config with ``overrides``; SIGKILL the first process of ``service`` whose
+def run_and_kill(out: Path, overrides: list[str], service: str, ready: Callable[[Status], bool],
+                 config: Path = SMOKE) -> subprocess.CompletedProcess[str]:
+    """``arl run config`` (the smoke config) with ``overrides``; SIGKILL the first process of ``service`` whose
     status makes ``ready`` true (asked as the read-only observer, as `arl status`); wait for the run."""
-    args = [sys.executable, "-m", "common.cli", "run", str(SMOKE), "--out", str(out), "--quiet"]
+    args = [sys.executable, "-m", "common.cli", "run", str(config), "--out", str(out), "--quiet"]
     for item in overrides:
         args += ["--set", item]
     launcher = subprocess.Popen(args, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -534,30 +558,39 @@ def test_ctrl_c_stops_every_process_and_arl_status_reads_a_running_run(tmp_path:
     assert state["totals"]["counted"] > 0
 
 
-@pytest.mark.slow
-def test_a_router_restart_mid_run_leaves_exact_counts(tmp_path: Path) -> None:
-    """Every session drops and reconnects (every liveliness token flaps): the run goes on, counts exact."""
-    args = [sys.executable, "-m", "common.cli", "run", str(SMOKE), "--out", str(tmp_path), "--quiet",
-            "--set", "arl.iterations=4", "--set", "arl.adversary_episodes=12", "--set", "arl.protagonist_episodes=12",
-            "--set", "service.max_lag_steps=32"]
+def run_with_router_restart(out: Path, config: Path, overrides: list[str], counted: int,
+                            outage_s: float = 1.0, phases: tuple[str, ...] = ()) -> subprocess.CompletedProcess[str]:
+    """``arl run config`` with ``overrides``; once the coordinator has counted ``counted`` episodes (and,
+    with ``phases``, its clock is in one of them), SIGKILL the run's router and start it again
+    ``outage_s`` later (the same command line: the run's config, so its credentials and access control);
+    wait for the run."""
+    args = [sys.executable, "-m", "common.cli", "run", str(config), "--out", str(out), "--quiet"]
+    for item in overrides:
+        args += ["--set", item]
     launcher = subprocess.Popen(args, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     router = None
     try:
         deadline = time.monotonic() + 90
-        state = tmp_path / "coordinator_state.json"
-        while time.monotonic() < deadline and not (
-                state.is_file() and json.loads(state.read_text())["totals"]["counted"] >= 10):
-            time.sleep(0.1)
-        port = yaml.safe_load((tmp_path / "config.yaml").read_text())["service"]["router_port"]
+        state = out / "coordinator_state.json"
+        def due() -> bool:
+            try:
+                now = json.loads(state.read_text())
+            except (OSError, ValueError):
+                return False  # not written yet
+            return now["totals"]["counted"] >= counted and (
+                not phases or now["clock"]["phase"] in phases)
+
+        while time.monotonic() < deadline and not due():
+            time.sleep(0.02)
+        port = yaml.safe_load((out / "config.yaml").read_text())["service"]["router_port"]
         old = [int(line.split(":")[0]) for line in processes_of(port) if "services.router" in line]
         assert len(old) == 1
-        # The same router again (its command line: the run's config, so its credentials and access control).
         argv = (Path("/proc") / str(old[0]) / "cmdline").read_bytes().split(b"\0")[:-1]
         os.kill(old[0], signal.SIGKILL)
-        time.sleep(1.0)
+        time.sleep(outage_s)
         router = subprocess.Popen([a.decode() for a in argv], cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL,
                                   stderr=subprocess.DEVNULL)
-        out, _ = launcher.communicate(timeout=RUN_TIMEOUT_S)
+        text, _ = launcher.communicate(timeout=RUN_TIMEOUT_S)
     finally:
         if launcher.poll() is None:
             launcher.send_signal(signal.SIGINT)
@@ -565,12 +598,20 @@ def test_a_router_restart_mid_run_leaves_exact_counts(tmp_path: Path) -> None:
         if router is not None:
             router.terminate()
             router.wait(timeout=30)
-    summary = check_complete_run(tmp_path, subprocess.CompletedProcess(args, launcher.returncode, out, ""),
-                                 tickets=False,  # a ticket given up during the flap may be run twice
-                                 lossless=False)  # batches put while no router was there are lost (seq gaps)
+    return subprocess.CompletedProcess(args, launcher.returncode, text, "")
+
+
+@pytest.mark.slow
+def test_a_router_restart_mid_run_leaves_exact_counts_and_loses_no_transition(tmp_path: Path) -> None:
+    """Every session drops and reconnects (every liveliness token flaps): the run goes on, counts exact,
+    and every transition sent is in its learner's replay once (whatever the outage lost was sent again)."""
+    proc = run_with_router_restart(tmp_path, SMOKE, ["arl.iterations=4", "arl.adversary_episodes=12",
+                                                     "arl.protagonist_episodes=12", "service.max_lag_steps=32"], 10)
+    summary = check_complete_run(tmp_path, proc, tickets=False)  # a ticket given up in the flap may run twice
     left = [m for m in metrics(tmp_path) if m["kind"] == "membership" and m["event"] == "leave"]
     assert {m["process_id"] for m in left} >= {"actor-0", "actor-1"}  # the flap happened
     assert summary["episodes"]["duplicates"] == 0
+    check_replay_exactly_once(tmp_path)  # (tests/test_faults.py makes sure batches are lost, and resent)
 
 
 @pytest.mark.slow

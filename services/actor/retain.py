@@ -12,8 +12,10 @@ the set also holds).
 A batch lost in transit with no learner restart (a router outage, a partition) is found the same way:
 the status's ``info.received`` says, per actor, the highest seq the learner ingested (``top``) and the
 holes below it (``missing``, ranges). A batch held ``service.resend_after_s`` after it was last sent,
-that is in a hole -- or above ``top`` while the learner's inbox is empty (``counters.queue`` 0: it is not
-waiting there) -- is sent again, at most once per ``resend_after_s``. A learner without replay
+that is in a hole with a later seq ingested than any sent before its last copy (one actor's batches
+arrive in the order sent, so that copy was lost, not queued) -- or above ``top`` while the learner's inbox
+is empty (``counters.queue`` 0: it is not waiting there) -- is sent again, at most once per
+``resend_after_s``. A learner without replay
 checkpoints has no ``durable``: its ``received`` watermark (every seq up to it ingested) trims instead.
 """
 
@@ -36,6 +38,9 @@ class Kept:
     payload: bytes
     sent_at: float
     """When it was last sent (the clock of :class:`Retain`)."""
+    mark: int
+    """The highest seq of its role sent when it was last sent: the learner ingests one actor's batches in
+    the order they were sent, so once it has ingested a seq above ``mark`` this copy was lost (not queued)."""
 
 
 def _count(x: Any) -> bool:
@@ -73,7 +78,7 @@ class Retain:
             kept = self.kept.setdefault(role, deque())
             if seq <= self.durable.get(role, -1):
                 return  # already in the learner's checkpoint (a resend of an old one)
-            kept.append(Kept(seq, payload, self.clock()))
+            kept.append(Kept(seq, payload, self.clock(), max(seq, kept[-1].mark if kept else seq)))
             while len(kept) > self.capacity:
                 kept.popleft()
                 self.overflow += 1
@@ -99,17 +104,18 @@ class Retain:
             before = self.incarnation.get(role)
             self.incarnation[role] = incarnation
             now = self.clock()
+            last = kept[-1].mark if kept else -1
             if before is not None and before != incarnation:
                 self.restarts_seen += 1
                 self.pending.extend((role, k.payload) for k in kept)
                 for k in kept:
-                    k.sent_at = now
+                    k.sent_at, k.mark = now, last
             elif self.resend_after_s > 0 and received is not None:
                 idle = counters is not None and counters.get("queue") == 0
                 for k in kept:
-                    if now - k.sent_at >= self.resend_after_s and _not_received(k.seq, received, idle):
+                    if now - k.sent_at >= self.resend_after_s and _lost(k, received, idle):
                         self.missing.append((role, k.payload))
-                        k.sent_at = now
+                        k.sent_at, k.mark = now, last
 
     def take_pending(self) -> list[tuple[str, bytes]]:
         """Batches to send again because their learner restarted."""
@@ -154,13 +160,14 @@ def _received(received: Any, actor_id: str) -> Received | None:
     return top, ranges[0][0] - 1 if ranges else top, ranges
 
 
-def _not_received(seq: int, received: Received, idle: bool) -> bool:
-    """Whether ``seq`` is one the learner shows it has not ingested: in a hole, or above its newest while
-    nothing waits in its inbox. Any other (below ``top`` and in no listed hole) was ingested, or is in a
-    hole the list had no room for (it is listed once the lower ones are filled)."""
+def _lost(k: Kept, received: Received, idle: bool) -> bool:
+    """Whether the learner shows it has not ingested ``k`` and no copy of it is on its way: in a hole with a
+    seq sent after its last copy ingested (batches of one actor arrive in the order sent), or above its
+    newest while nothing waits in its inbox. One below ``top`` in no listed hole was ingested, or is in a
+    hole the list had no room for (listed once the lower ones are filled)."""
     top, watermark, ranges = received
-    if seq <= watermark:
+    if k.seq <= watermark:
         return False
-    if seq > top:
+    if k.seq > top:
         return idle
-    return any(lo <= seq <= hi for lo, hi in ranges)
+    return top > k.mark and any(lo <= k.seq <= hi for lo, hi in ranges)
