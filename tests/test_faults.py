@@ -61,18 +61,28 @@ def test_the_coordinator_state_never_counts_a_metrics_line_a_crash_lost(tmp_path
     assert path.read_text().splitlines() == ['{"kind": "episode", "counted": true}']
 
 
-def test_a_router_outage_mid_phase_loses_no_transition(tmp_path: Path) -> None:
-    """The router SIGKILLed mid-phase and started again 2 s later, with no learner restart: the counts are
-    exact, and every transition any actor sent is in its learner's replay exactly once, no seq gap left.
-    Batches in flight when the router dies are lost in transit (not every run: the actors mostly wait for
-    credit, which stops with the announcements); their learners' status shows the holes
-    (``info.received``) and the actors send them again (``resent N batches lost in transit``, counted in
-    the figure this prints; the rule itself: tests/test_retain.py)."""
-    proc = run_with_router_restart(tmp_path, SMOKE, ["arl.iterations=2", "arl.adversary_episodes=60",
-                                                     "arl.protagonist_episodes=60", "service.max_lag_steps=2000"],
-                                   20, outage_s=2.0, phases=("adversary", "protagonist"))
+SNAKE = ["###########", "#S........#", "#########.#", "#.........#", "#.#########", "#........G#", "###########"]
+"""A corridor 27 cells long from start to goal: an untrained policy's episode runs to its horizon."""
+
+
+def test_batches_lost_in_a_router_outage_are_sent_again_and_the_replay_holds_each_once(tmp_path: Path) -> None:
+    """The router SIGKILLed mid-phase, with no learner restart, while the actors are inside long episodes
+    (a long corridor to the goal, so an untrained policy's episode runs its 400-step horizon; batches of
+    32; credit to spare): they go on stepping and putting batches while it
+    is gone, and those are lost in transit. Their learners' status shows the holes (``info.received``);
+    the actors send those batches again: counts exact, and every transition any actor sent is in its
+    learner's replay exactly once, no seq gap left."""
+    proc = run_with_router_restart(tmp_path, SMOKE, ["arl.iterations=2", "arl.adversary_episodes=8",
+                                                     "arl.protagonist_episodes=8", "env.kwargs.horizon=400",
+                                                     f"env.kwargs.layout={json.dumps(SNAKE)}",
+                                                     "service.batch_transitions=32", "service.max_lag_steps=20000",
+                                                     "protagonist.buffer_size=100000", "adversary.buffer_size=100000",
+                                                     "protagonist.updates_per_step=0.2",
+                                                     "adversary.updates_per_step=0.2"],
+                                   1, outage_s=1.5, phases=("adversary", "protagonist"), in_phase=2)
     summary = check_complete_run(tmp_path, proc, tickets=False)  # a ticket given up in the flap may run twice
     assert summary["episodes"]["duplicates"] == 0
-    assert resent(tmp_path, "restart") == 0  # no learner restarted: any resend is of a batch lost in transit
+    assert resent(tmp_path, "lost") > 0, "nothing was lost in the outage: the test proves nothing"
+    assert resent(tmp_path, "restart") == 0  # no learner restarted: the resends are of batches lost in transit
     sizes = check_replay_exactly_once(tmp_path)
     print(f"router outage: {resent(tmp_path, 'lost')} batches resent, replay {sizes}")
