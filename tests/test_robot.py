@@ -16,7 +16,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zenoh
 
+from common.keys import RunKeys
 from common.kinematics import ArmKinematics
 from common.messages import DecodeError, EncodeError
 from common.robot_protocol import (
@@ -29,6 +31,7 @@ from common.robot_protocol import (
 )
 from common.safety import SafetyLayer
 from common.service_config import RobotConfig, load_service_config
+from common.zenoh_session import open_session
 from services.robot_sim.rig import ROBOT, Rig, hardware_env
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -384,22 +387,44 @@ def _check_robot_run(out: Path, proc: subprocess.CompletedProcess[str]) -> list[
     return counted
 
 
-def test_a_router_killed_in_a_hardware_actors_phase_loses_nothing_it_collected(tmp_path: Path) -> None:
-    """The router SIGKILLed during a protagonist phase (the phase the hardware actor runs, on the simulated
-    robot) and started again 1.5 s later: the run completes with exact counts, and the replay holds every
-    transition the hardware actor (and the sim one) sent, once, no seq gap left -- what was lost in transit
-    was sent again once its learner's status showed it missing (the robot holding within a period when the
-    router dies mid-episode: test_watchdog_both_ways_and_the_robot_holds_within_a_period_when_the_router_dies)."""
+def test_a_router_killed_mid_episode_of_a_hardware_actor_loses_nothing_it_collected(tmp_path: Path) -> None:
+    """The router SIGKILLed while the hardware actor steps a protagonist episode on the simulated robot (its
+    step count moving, read from its status as `arl status` does), and started again 1.5 s later: the
+    episode ends (flagged ``stale_state``: the robot's state comes over the router), its transitions go out
+    while the router is gone, and the actor sends them again once its learner's status shows them missing.
+    The run completes with exact counts, and the replay holds every transition the hardware actor (and
+    the sim one) sent, once, no seq gap left. (The robot holding within a control period when the router
+    dies: test_watchdog_both_ways_and_the_robot_holds_within_a_period_when_the_router_dies.)"""
+    from services.launch import query_status
     from tests.test_service import resent, run_with_router_restart
 
     out = tmp_path / "run"
-    proc = run_with_router_restart(out, SMOKE, [], 3, outage_s=1.5, phases=("protagonist",))
+    observer: list[zenoh.Session] = []  # read-only, as `arl status`
+    before: dict[str, float] = {}
+
+    def stepping(run_dir: Path) -> bool:
+        """The hardware actor's step count moved since the last look: it is inside an episode."""
+        svc = load_service_config(run_dir / "config.yaml").service
+        if not observer:
+            observer.append(open_session(svc.zenoh_client(None, "observer")))
+        for st in query_status(observer[0], RunKeys(svc.run_id), "actor", timeout_s=0.3):
+            if st.process_id == "hw-actor-0" and st.info.get("phase") == "protagonist":
+                steps = st.counters["steps"]
+                moved = "steps" in before and steps > before["steps"]
+                before["steps"] = steps
+                return moved
+        return False
+
+    try:
+        proc = run_with_router_restart(out, SMOKE, [], 2, outage_s=1.5, phases=("protagonist",), ready=stepping)
+    finally:
+        for session in observer:
+            session.close()
     _check_robot_run(out, proc)
-    assert "transitions sent" in (out / "logs" / "hw-actor-0.log").read_text()
+    hw_log = (out / "logs" / "hw-actor-0.log").read_text()
+    assert "stale_state" in hw_log, hw_log[-3000:]  # the link loss ended its episode
+    assert re.search(r"hw-actor-0: resent \d+ batches lost in transit", hw_log), hw_log[-3000:]
     assert resent(out, "restart") == 0  # no learner restarted
-    left = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
-    assert any(m["kind"] == "membership" and m["event"] == "leave" and m["process_id"] == "hw-actor-0"
-               for m in left)  # the outage reached the hardware actor (its token flapped)
 
 
 def test_the_hardware_actors_episodes_survive_a_learner_restart(tmp_path: Path) -> None:

@@ -560,9 +560,11 @@ def test_ctrl_c_stops_every_process_and_arl_status_reads_a_running_run(tmp_path:
 
 def run_with_router_restart(out: Path, config: Path, overrides: list[str], counted: int,
                             outage_s: float = 1.0, phases: tuple[str, ...] = (),
-                            in_phase: int = 0) -> subprocess.CompletedProcess[str]:
+                            in_phase: int = 0, ready: Callable[[Path], bool] | None = None
+                            ) -> subprocess.CompletedProcess[str]:
     """``arl run config`` with ``overrides``; once the coordinator has counted ``counted`` episodes (and,
-    with ``phases``, its clock is in one of them with ``in_phase`` episodes counted in it), SIGKILL the run's router and start it again
+    with ``phases``, its clock is in one of them with ``in_phase`` episodes counted in it; and ``ready(out)``
+    is true when given), SIGKILL the run's router and start it again
     ``outage_s`` later (the same command line: the run's config, so its credentials and access control);
     wait for the run."""
     args = [sys.executable, "-m", "common.cli", "run", str(config), "--out", str(out), "--quiet"]
@@ -579,7 +581,8 @@ def run_with_router_restart(out: Path, config: Path, overrides: list[str], count
             except (OSError, ValueError):
                 return False  # not written yet
             return now["totals"]["counted"] >= counted and (
-                not phases or (now["clock"]["phase"] in phases and now["clock"]["episodes_in_phase"] >= in_phase))
+                not phases or (now["clock"]["phase"] in phases and now["clock"]["episodes_in_phase"] >= in_phase)
+            ) and (ready is None or ready(out))
 
         while time.monotonic() < deadline and not due():
             time.sleep(0.02)
