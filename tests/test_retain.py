@@ -133,6 +133,9 @@ def test_a_batch_lost_in_transit_is_resent_once_it_is_older_than_the_bound_and_n
     assert r.take_missing() == []
     r.sent("protagonist", 6, b"p6")  # sent after that copy: ingested, so the copy of 3 was lost too
     r.learner_status("protagonist", *received(6, 3, 3, queue=5))
+    assert r.take_missing() == []  # statuses come at 10-20 Hz: kept batches are looked at 10 times per bound
+    clock.now = 10.5
+    r.learner_status("protagonist", *received(6, 3, 3, queue=5))
     assert r.take_missing() == [("protagonist", b"p3")] and r.resent_missing == 3
     assert r.take_pending() == [] and r.resent == 0  # no restart: nothing else goes again
 
@@ -145,6 +148,7 @@ def test_a_batch_above_the_learners_newest_is_resent_only_while_its_inbox_is_emp
     clock.now = 6.0
     r.learner_status("protagonist", *received(1, queue=3))  # 2, 3 may be waiting in its inbox
     assert r.take_missing() == []
+    clock.now = 6.5
     r.learner_status("protagonist", *received(1, queue=0))  # they are not: lost
     assert r.take_missing() == [("protagonist", b"p2"), ("protagonist", b"p3")]
     info, counters = received(1)

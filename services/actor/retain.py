@@ -32,6 +32,11 @@ from typing import Any
 from services.guard import RECEIVED_ACTORS
 
 
+SCANS_PER_BOUND = 10
+"""How often per ``resend_after_s`` the kept batches are looked at for resending (so one goes again at
+most a tenth of the bound late)."""
+
+
 @dataclass
 class Kept:
     seq: int
@@ -61,6 +66,7 @@ class Retain:
         self.kept: dict[str, deque[Kept]] = {}
         self.durable: dict[str, int] = {}
         self.incarnation: dict[str, str] = {}
+        self.scanned: dict[str, float] = {}  # per role, when kept batches were last looked at for resending
         self.pending: list[tuple[str, bytes]] = []
         self.missing: list[tuple[str, bytes]] = []
         self.overflow = 0
@@ -110,7 +116,9 @@ class Retain:
                 self.pending.extend((role, k.payload) for k in kept)
                 for k in kept:
                     k.sent_at, k.mark = now, last
-            elif self.resend_after_s > 0 and received is not None:
+            elif (self.resend_after_s > 0 and received is not None
+                  and now - self.scanned.get(role, -float("inf")) >= self.resend_after_s / SCANS_PER_BOUND):
+                self.scanned[role] = now  # (statuses come at 10-20 Hz: a scan of every kept batch each is waste)
                 idle = counters is not None and counters.get("queue") == 0
                 for k in kept:
                     if now - k.sent_at >= self.resend_after_s and _lost(k, received, idle):
