@@ -31,7 +31,6 @@ from typing import Any
 
 from services.guard import RECEIVED_ACTORS
 
-
 SCANS_PER_BOUND = 10
 """How often per ``resend_after_s`` the kept batches are looked at for resending (so one goes again at
 most a tenth of the bound late)."""
@@ -158,10 +157,11 @@ def _received(received: Any, actor_id: str) -> Received | None:
         return (-1, -1, []) if len(received) < RECEIVED_ACTORS else None  # nothing of it ingested
     if not isinstance(entry, Mapping):
         return None
-    top, flat = entry.get("top"), entry.get("missing")
+    top: Any = entry.get("top")
+    flat: Any = entry.get("missing")
     if not _count(top) or not isinstance(flat, (list, tuple)) or len(flat) % 2 or not all(_count(s) for s in flat):
         return None
-    ranges = [(flat[i], flat[i + 1]) for i in range(0, len(flat), 2)]
+    ranges = [(int(flat[i]), int(flat[i + 1])) for i in range(0, len(flat), 2)]
     if any(lo > hi or hi >= top for lo, hi in ranges) or any(
             a[1] >= b[0] for a, b in itertools.pairwise(ranges)):
         return None
