@@ -123,13 +123,13 @@ def test_a_batch_lost_in_transit_is_resent_once_it_is_older_than_the_bound_and_n
     r.learner_status("protagonist", *received(5, 2, 3))
     assert r.take_missing() == []  # 2 and 3 are missing, but only just sent
     clock.now = 5.0
-    r.learner_status("protagonist", *received(5, 2, 3))
+    r.learner_status("protagonist", *received(5, 2, 3, queue=9))  # 4 and 5 came after them: lost, not queued
     assert r.take_missing() == [("protagonist", b"p2"), ("protagonist", b"p3")]
     clock.now = 7.0
     r.learner_status("protagonist", *received(5, 2, 3))  # the resent ones are still on their way
     assert r.take_missing() == []
     clock.now = 10.0
-    r.learner_status("protagonist", *received(5, 3, 3))  # 2 arrived; 3's copy may still wait in its inbox
+    r.learner_status("protagonist", *received(5, 3, 3, queue=2))  # 2 arrived; 3's copy may wait in its inbox
     assert r.take_missing() == []
     r.sent("protagonist", 6, b"p6")  # sent after that copy: ingested, so the copy of 3 was lost too
     r.learner_status("protagonist", *received(6, 3, 3, queue=5))
@@ -137,6 +137,12 @@ def test_a_batch_lost_in_transit_is_resent_once_it_is_older_than_the_bound_and_n
     clock.now = 10.5
     r.learner_status("protagonist", *received(6, 3, 3, queue=5))
     assert r.take_missing() == [("protagonist", b"p3")] and r.resent_missing == 3
+    clock.now = 16.0  # that copy lost too, and nothing sent since: an empty inbox says it is not on its way
+    r.learner_status("protagonist", *received(6, 3, 3, queue=1))
+    assert r.take_missing() == []
+    clock.now = 16.5
+    r.learner_status("protagonist", *received(6, 3, 3, queue=0))
+    assert r.take_missing() == [("protagonist", b"p3")]
     assert r.take_pending() == [] and r.resent == 0  # no restart: nothing else goes again
 
 
