@@ -171,8 +171,8 @@ def _received(received: Any, actor_id: str) -> Received | None:
 def _lost(k: Kept, received: Received, idle: bool) -> bool:
     """Whether the learner shows it has not ingested ``k`` and no copy of it is on its way: in a hole, with a
     seq sent after its last copy ingested (batches of one actor arrive in the order sent) or nothing waiting
-    in its inbox; or above its newest while nothing waits in its inbox. One below ``top`` in no listed hole was ingested, or is in a
-    hole the list had no room for (listed once the lower ones are filled)."""
+    in its inbox; or above its newest while nothing waits in its inbox. One below ``top`` in no listed
+    hole was ingested, or is in a hole the list had no room for (listed once the lower ones are filled)."""
     top, watermark, ranges = received
     if k.seq <= watermark:
         return False
