@@ -10,6 +10,7 @@ from common.checkpoint_set import latest_set
 from common.messages import Status
 from tests.test_service import (
     SMOKE,
+    Stepping,
     check_complete_run,
     check_replay_exactly_once,
     metrics,
@@ -66,20 +67,19 @@ SNAKE = ["###########", "#S........#", "#########.#", "#.........#", "#.########
 
 
 def test_batches_lost_in_a_router_outage_are_sent_again_and_the_replay_holds_each_once(tmp_path: Path) -> None:
-    """The router SIGKILLed mid-phase, with no learner restart, while the actors are inside long episodes
-    (a long corridor to the goal, so an untrained policy's episode runs its 400-step horizon; batches of
-    32; credit to spare): they go on stepping and putting batches while it
-    is gone, and those are lost in transit. Their learners' status shows the holes (``info.received``);
-    the actors send those batches again: counts exact, and every transition any actor sent is in its
-    learner's replay exactly once, no seq gap left."""
-    proc = run_with_router_restart(tmp_path, SMOKE, ["arl.iterations=2", "arl.adversary_episodes=8",
-                                                     "arl.protagonist_episodes=8", "env.kwargs.horizon=400",
-                                                     f"env.kwargs.layout={json.dumps(SNAKE)}",
-                                                     "service.batch_transitions=32", "service.max_lag_steps=20000",
-                                                     "protagonist.buffer_size=100000", "adversary.buffer_size=100000",
-                                                     "protagonist.updates_per_step=0.2",
-                                                     "adversary.updates_per_step=0.2"],
-                                   1, outage_s=1.5, phases=("adversary", "protagonist"), in_phase=2)
+    """The router SIGKILLed mid-episode (actor-0's step count moving in a protagonist phase), twice, with no
+    learner restart, while the actors are inside long episodes (a long corridor to the goal, so an untrained
+    policy's episode runs its 400-step horizon; batches of 32; credit to spare): they go on stepping and
+    putting batches while it is gone, and those are lost in transit. Their learners' status shows the
+    holes (``info.received``); the actors send those batches again: counts exact, and every transition
+    any actor sent is in its learner's replay exactly once, no seq gap left."""
+    overrides = ["arl.iterations=2", "arl.adversary_episodes=8", "arl.protagonist_episodes=8",
+                 "env.kwargs.horizon=400", f"env.kwargs.layout={json.dumps(SNAKE)}", "service.batch_transitions=32",
+                 "service.max_lag_steps=20000", "protagonist.buffer_size=100000", "adversary.buffer_size=100000",
+                 "protagonist.updates_per_step=0.2", "adversary.updates_per_step=0.2"]
+    with Stepping("actor-0", "protagonist") as stepping:
+        proc = run_with_router_restart(tmp_path, SMOKE, overrides, 1, outage_s=1.5, phases=("protagonist",),
+                                       ready=stepping, outages=2)
     summary = check_complete_run(tmp_path, proc, tickets=False)  # a ticket given up in the flap may run twice
     assert summary["episodes"]["duplicates"] == 0
     assert resent(tmp_path, "lost") > 0, "nothing was lost in the outage: the test proves nothing"

@@ -16,9 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import zenoh
 
-from common.keys import RunKeys
 from common.kinematics import ArmKinematics
 from common.messages import DecodeError, EncodeError
 from common.robot_protocol import (
@@ -31,7 +29,6 @@ from common.robot_protocol import (
 )
 from common.safety import SafetyLayer
 from common.service_config import RobotConfig, load_service_config
-from common.zenoh_session import open_session
 from services.robot_sim.rig import ROBOT, Rig, hardware_env
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -395,31 +392,11 @@ def test_a_router_killed_mid_episode_of_a_hardware_actor_loses_nothing_it_collec
     The run completes with exact counts, and the replay holds every transition the hardware actor (and
     the sim one) sent, once, no seq gap left. (The robot holding within a control period when the router
     dies: test_watchdog_both_ways_and_the_robot_holds_within_a_period_when_the_router_dies.)"""
-    from services.launch import query_status
-    from tests.test_service import resent, run_with_router_restart
+    from tests.test_service import Stepping, resent, run_with_router_restart
 
     out = tmp_path / "run"
-    observer: list[zenoh.Session] = []  # read-only, as `arl status`
-    before: dict[str, float] = {}
-
-    def stepping(run_dir: Path) -> bool:
-        """The hardware actor's step count moved since the last look: it is inside an episode."""
-        svc = load_service_config(run_dir / "config.yaml").service
-        if not observer:
-            observer.append(open_session(svc.zenoh_client(None, "observer")))
-        for st in query_status(observer[0], RunKeys(svc.run_id), "actor", timeout_s=0.3):
-            if st.process_id == "hw-actor-0" and st.info.get("phase") == "protagonist":
-                steps = st.counters["steps"]
-                moved = "steps" in before and steps > before["steps"]
-                before["steps"] = steps
-                return moved
-        return False
-
-    try:
+    with Stepping("hw-actor-0", "protagonist") as stepping:
         proc = run_with_router_restart(out, SMOKE, [], 2, outage_s=1.5, phases=("protagonist",), ready=stepping)
-    finally:
-        for session in observer:
-            session.close()
     _check_robot_run(out, proc)
     hw_log = (out / "logs" / "hw-actor-0.log").read_text()
     assert "stale_state" in hw_log, hw_log[-3000:]  # the link loss ended its episode

@@ -558,42 +558,77 @@ def test_ctrl_c_stops_every_process_and_arl_status_reads_a_running_run(tmp_path:
     assert state["totals"]["counted"] > 0
 
 
+class Stepping:
+    """A ``ready`` for :func:`run_with_router_restart`: true once ``actor_id``'s step count (its status, read
+    as `arl status` does, as the observer) has moved between two looks in ``phase``: it is inside an
+    episode. A context manager: it closes its session."""
+
+    def __init__(self, actor_id: str, phase: str) -> None:
+        self.actor_id, self.phase = actor_id, phase
+        self.session: zenoh.Session | None = None
+        self.before: float | None = None
+
+    def __call__(self, out: Path) -> bool:
+        svc = load_service_config(out / "config.yaml").service
+        if self.session is None:
+            self.session = open_session(svc.zenoh_client(None, "observer"))
+        for st in query_status(self.session, RunKeys(svc.run_id), "actor", timeout_s=0.3):
+            if st.process_id == self.actor_id and st.info.get("phase") == self.phase:
+                steps, before = st.counters["steps"], self.before
+                self.before = steps
+                return before is not None and steps > before
+        return False
+
+    def __enter__(self) -> Stepping:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.session is not None:
+            self.session.close()
+
+
 def run_with_router_restart(out: Path, config: Path, overrides: list[str], counted: int,
                             outage_s: float = 1.0, phases: tuple[str, ...] = (),
-                            in_phase: int = 0, ready: Callable[[Path], bool] | None = None
-                            ) -> subprocess.CompletedProcess[str]:
+                            in_phase: int = 0, ready: Callable[[Path], bool] | None = None,
+                            outages: int = 1) -> subprocess.CompletedProcess[str]:
     """``arl run config`` with ``overrides``; once the coordinator has counted ``counted`` episodes (and,
     with ``phases``, its clock is in one of them with ``in_phase`` episodes counted in it; and ``ready(out)``
-    is true when given), SIGKILL the run's router and start it again
-    ``outage_s`` later (the same command line: the run's config, so its credentials and access control);
-    wait for the run."""
+    is true when given), SIGKILL the run's router and start it again ``outage_s`` later (the same command
+    line: the run's config, so its credentials and access control); ``outages`` times (each at least 3 s
+    after the last, while the run goes on); wait for the run."""
     args = [sys.executable, "-m", "common.cli", "run", str(config), "--out", str(out), "--quiet"]
     for item in overrides:
         args += ["--set", item]
     launcher = subprocess.Popen(args, cwd=ROOT, env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     router = None
-    try:
-        deadline = time.monotonic() + 90
-        state = out / "coordinator_state.json"
-        def due() -> bool:
-            try:
-                now = json.loads(state.read_text())
-            except (OSError, ValueError):
-                return False  # not written yet
-            return now["totals"]["counted"] >= counted and (
-                not phases or (now["clock"]["phase"] in phases and now["clock"]["episodes_in_phase"] >= in_phase)
-            ) and (ready is None or ready(out))
+    state = out / "coordinator_state.json"
 
-        while time.monotonic() < deadline and not due():
-            time.sleep(0.02)
-        port = yaml.safe_load((out / "config.yaml").read_text())["service"]["router_port"]
-        old = [int(line.split(":")[0]) for line in processes_of(port) if "services.router" in line]
-        assert len(old) == 1
-        argv = (Path("/proc") / str(old[0]) / "cmdline").read_bytes().split(b"\0")[:-1]
-        os.kill(old[0], signal.SIGKILL)
-        time.sleep(outage_s)
-        router = subprocess.Popen([a.decode() for a in argv], cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL,
-                                  stderr=subprocess.DEVNULL)
+    def due() -> bool:
+        try:
+            now = json.loads(state.read_text())
+        except (OSError, ValueError):
+            return False  # not written yet
+        return now["totals"]["counted"] >= counted and (
+            not phases or (now["clock"]["phase"] in phases and now["clock"]["episodes_in_phase"] >= in_phase)
+        ) and (ready is None or ready(out))
+
+    try:
+        for k in range(outages):
+            deadline = time.monotonic() + 90
+            while launcher.poll() is None and time.monotonic() < deadline and not due():
+                time.sleep(0.02)
+            if launcher.poll() is not None:
+                assert k > 0, "the run ended before the router was killed"
+                break
+            port = yaml.safe_load((out / "config.yaml").read_text())["service"]["router_port"]
+            old = [int(line.split(":")[0]) for line in processes_of(port) if "services.router" in line]
+            assert len(old) == 1
+            argv = (Path("/proc") / str(old[0]) / "cmdline").read_bytes().split(b"\0")[:-1]
+            os.kill(old[0], signal.SIGKILL)
+            time.sleep(outage_s)
+            router = subprocess.Popen([a.decode() for a in argv], cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL,
+                                      stderr=subprocess.DEVNULL)
+            time.sleep(3.0)
         text, _ = launcher.communicate(timeout=RUN_TIMEOUT_S)
     finally:
         if launcher.poll() is None:
