@@ -166,8 +166,11 @@ class HardwareEnv(gym.Env):
             if ok:
                 break
             st = self.link.status
-            if st is not None and st.reset_seq != seq and st.state == "idle" and time.monotonic() - sent > 0.25:
-                seq = self.link.reset(q, label, prompt)  # refused (e-stop, since released) or lost: again
+            if (st is not None and st.reset_seq != seq and st.state in ("idle", "ready")
+                    and time.monotonic() - sent > 0.25):
+                # refused (e-stop, since released) or lost (put while the router was down: the driver is
+                # still ready from the reset before, or idle): again
+                seq = self.link.reset(q, label, prompt)
                 sent = time.monotonic()
         # a joint state measured after the driver got ready
         since = self.link.state.seq if self.link.state is not None else -1
