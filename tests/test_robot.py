@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from common.kinematics import ArmKinematics
 from common.messages import DecodeError, EncodeError
@@ -375,11 +376,14 @@ def _check_robot_run(out: Path, proc: subprocess.CompletedProcess[str]) -> list[
     from tests.test_service import check_replay_exactly_once
 
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    arl = yaml.safe_load((out / "config.yaml").read_text())["arl"]
+    expected = {f"{i}/{phase}": arl[f"{phase}_episodes"] for i in range(arl["iterations"])
+                for phase in ("adversary", "protagonist")}
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["counts"] == {"0/adversary": 2, "0/protagonist": 4, "1/adversary": 2, "1/protagonist": 4}
+    assert summary["counts"] == expected
     counted = [m for m in (json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines())
                if m["kind"] == "episode" and m["counted"]]
-    assert len(counted) == 12 and summary["episodes"]["duplicates"] == 0
+    assert len(counted) == sum(expected.values()) and summary["episodes"]["duplicates"] == 0
     check_replay_exactly_once(out)
     return counted
 
@@ -409,15 +413,18 @@ def test_the_hardware_actors_episodes_survive_a_learner_restart(tmp_path: Path) 
     protagonist episodes only), restarted by `arl run`: counts exact, and its replay holds each counted
     hardware episode's transitions once (with every other transition sent)."""
     from common.messages import Status
-    from tests.test_service import run_and_kill
+    from tests.test_service import resent, run_and_kill
 
     def ready(st: Status) -> bool:
-        return "hw-actor-0" in st.info["ingested_by_actor"] and st.counters["ingested"] > 40
+        return "hw-actor-0" in st.info["ingested_by_actor"] and st.counters["ingested"] > 20
 
     out = tmp_path / "run"
-    proc = run_and_kill(out, [], "learner_protagonist", ready, config=SMOKE)
+    # 4 iterations, so that the run goes on well after the kill: an actor that exits (at `done`) before the
+    # learner is back cannot send it what it lost (docs/reliability.md, still open)
+    proc = run_and_kill(out, ["arl.iterations=4"], "learner_protagonist", ready, config=SMOKE)
     counted = _check_robot_run(out, proc)
     restarts = [json.loads(line) for line in (out / "restarts.jsonl").read_text().splitlines()]
     assert [(r["service"], r["exit_code"]) for r in restarts] == [("learner_protagonist", -signal.SIGKILL)]
     hardware = [e for e in counted if e["actor_kind"] == "hardware"]
     assert hardware, "no hardware episode counted"
+    assert resent(out, "restart") > 0, "no actor sent anything again: the kill lost nothing to recover"

@@ -110,6 +110,12 @@ class RobotLink:
             return self.cond.wait_for(ready, timeout_s)
 
 
+READY_RETRY_S = 2.0
+"""A driver still ``ready`` from the reset before this long after a reset request was put has not seen it
+(lost while the router was down): it is put again. Long, so that a slow status is not taken for a loss
+(a second request would make the driver reset again)."""
+
+
 class HardwareEnv(gym.Env):
     """The task on the robot (see the module docstring). One per robot; :meth:`close` it."""
 
@@ -166,10 +172,11 @@ class HardwareEnv(gym.Env):
             if ok:
                 break
             st = self.link.status
-            if (st is not None and st.reset_seq != seq and st.state in ("idle", "ready")
-                    and time.monotonic() - sent > 0.25):
+            waited = time.monotonic() - sent
+            if st is not None and st.reset_seq != seq and (
+                    (st.state == "idle" and waited > 0.25) or (st.state == "ready" and waited > READY_RETRY_S)):
                 # refused (e-stop, since released) or lost (put while the router was down: the driver is
-                # still ready from the reset before, or idle): again
+                # idle, or still ready from the reset before): again
                 seq = self.link.reset(q, label, prompt)
                 sent = time.monotonic()
         # a joint state measured after the driver got ready
