@@ -288,7 +288,10 @@ class LearnerCore:
                             # per actor, the last batch seq its newest checkpoint set holds (with every
                             # one before it): actors keep what is above it, and send it again when the
                             # incarnation changes (services/actor/retain.py)
-                            **({"durable": dict(self.durable)} if self.svc.checkpoint_replay else {})})
+                            **({"durable": dict(self.durable)} if self.svc.checkpoint_replay else {}),
+                            # per actor, its newest seq and the holes below it: actors send again a
+                            # batch lost in transit (services/actor/retain.py)
+                            "received": self.replays.received()})
 
     # --- checkpoint sets --------------------------------------------------------------------------------
 

@@ -4,33 +4,22 @@ and loses nothing: counts exact, no episode counted twice, every transition in i
 from __future__ import annotations
 
 import json
-import re
 import signal
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from common.checkpoint_set import latest_set
 from common.messages import Status
-from common.sac.arrays import load_npz
-from tests.test_service import check_complete_run, learner_counters, metrics, run_and_kill, transitions_sent
-
-
-def check_replays_hold_every_transition_once(out: Path) -> None:
-    """Every transition any actor sent is in its learner's newest replay, none twice, no seq hole."""
-    sent = {"protagonist": 0, "adversary": 0}
-    for role in sent:
-        counters = learner_counters(out, role)
-        found = latest_set(out / "checkpoints" / role)
-        assert found is not None
-        replay = load_npz(found.file("replay.npz"))
-        rows = np.concatenate([replay["obs"], replay["actions"], replay["next_obs"]], axis=1)
-        assert len(np.unique(rows, axis=0)) == len(rows), f"{role}: a transition is in the replay twice"
-        assert len(rows) == counters["ingested"], role
-        assert counters["seq_gaps"] == 0, role
-        sent[role] = len(rows)
-    assert sum(sent.values()) == transitions_sent(out)
+from tests.test_service import (
+    SMOKE,
+    Stepping,
+    check_complete_run,
+    check_replay_exactly_once,
+    metrics,
+    resent,
+    run_and_kill,
+    run_with_router_restart,
+)
 
 
 def check_no_episode_counted_twice(out: Path) -> None:
@@ -58,12 +47,9 @@ def test_a_learner_killed_mid_phase_is_restarted_and_its_replay_holds_every_tran
     left = [m for m in metrics(tmp_path) if m["kind"] == "membership" and m["service"] == "learner_protagonist"]
     events = [m["event"] for m in left]
     assert events[:3] == ["join", "leave", "join"], events  # the restart is in the run's metrics
-    resent = 0
-    for log in (tmp_path / "logs").glob("actor-*.log"):
-        text = log.read_text()
-        resent += sum(int(n) for n in re.findall(r"sent (\d+) batches again", text))
-    assert resent > 0, "no actor sent anything again: the kill lost nothing to recover"
-    check_replays_hold_every_transition_once(tmp_path)  # exactly once
+    # Exactly once: every transition any actor sent is in its learner's replay, none twice.
+    assert resent(tmp_path, "restart") > 0, "no actor sent anything again: the kill lost nothing to recover"
+    check_replay_exactly_once(tmp_path)
 
 
 def test_the_coordinator_killed_mid_phase_resumes_its_phase_and_counts_nothing_twice(tmp_path: Path) -> None:
@@ -88,7 +74,7 @@ def test_the_coordinator_killed_mid_phase_resumes_its_phase_and_counts_nothing_t
     log = (tmp_path / "logs" / "coordinator.log").read_text()
     assert f"resumed: iteration {killed_at['iteration']}, phase {killed_at['phase']}" in log, log[-2000:]
     check_no_episode_counted_twice(tmp_path)
-    check_replays_hold_every_transition_once(tmp_path)
+    check_replay_exactly_once(tmp_path)
 
 
 def test_the_coordinator_state_never_counts_a_metrics_line_a_crash_lost(tmp_path: Path) -> None:
@@ -107,3 +93,29 @@ def test_the_coordinator_state_never_counts_a_metrics_line_a_crash_lost(tmp_path
         metrics.write('{"kind": "episode", "counted": true, "after": "the state"}\n')
     _truncate_metrics(path, json.loads(state.read_text())["metrics_bytes"])
     assert path.read_text().splitlines() == ['{"kind": "episode", "counted": true}']
+
+
+SNAKE = ["###########", "#S........#", "#########.#", "#.........#", "#.#########", "#........G#", "###########"]
+"""A corridor 27 cells long from start to goal: an untrained policy's episode runs to its horizon."""
+
+
+def test_batches_lost_in_a_router_outage_are_sent_again_and_the_replay_holds_each_once(tmp_path: Path) -> None:
+    """The router SIGKILLed mid-episode (actor-0's step count moving in a protagonist phase), twice, with no
+    learner restart, while the actors are inside long episodes (a long corridor to the goal, so an untrained
+    policy's episode runs its 400-step horizon; batches of 32; credit to spare): they go on stepping and
+    putting batches while it is gone, and those are lost in transit. Their learners' status shows the
+    holes (``info.received``); the actors send those batches again: counts exact, and every transition
+    any actor sent is in its learner's replay exactly once, no seq gap left."""
+    overrides = ["arl.iterations=2", "arl.adversary_episodes=8", "arl.protagonist_episodes=8",
+                 "env.kwargs.horizon=400", f"env.kwargs.layout={json.dumps(SNAKE)}", "service.batch_transitions=32",
+                 "service.max_lag_steps=20000", "protagonist.buffer_size=100000", "adversary.buffer_size=100000",
+                 "protagonist.updates_per_step=0.2", "adversary.updates_per_step=0.2"]
+    with Stepping("actor-0", "protagonist") as stepping:
+        proc = run_with_router_restart(tmp_path, SMOKE, overrides, 1, outage_s=1.5, phases=("protagonist",),
+                                       ready=stepping, outages=2)
+    summary = check_complete_run(tmp_path, proc, tickets=False)  # a ticket given up in the flap may run twice
+    assert summary["episodes"]["duplicates"] == 0
+    assert resent(tmp_path, "lost") > 0, "nothing was lost in the outage: the test proves nothing"
+    assert resent(tmp_path, "restart") == 0  # no learner restarted: the resends are of batches lost in transit
+    sizes = check_replay_exactly_once(tmp_path)
+    print(f"router outage: {resent(tmp_path, 'lost')} batches resent, replay {sizes}")
