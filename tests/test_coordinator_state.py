@@ -8,6 +8,7 @@ phantom member never holds the phase; a stuck learner is named).
 from __future__ import annotations
 
 import itertools
+import queue
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -18,6 +19,7 @@ import pytest
 from common.config import ConfigError
 from common.messages import DropCounter, EpisodeReport, Status, Tickets, Weights
 from common.service_config import load_service_config
+from services.coordinator.loop import _work_off
 from services.coordinator.state import CoordinatorState, Decisions
 
 SMOKE = Path(__file__).resolve().parents[1] / "configs" / "smoke.yaml"
@@ -374,3 +376,30 @@ def test_a_late_evaluation_report_is_progress() -> None:
     r = _report(sim.cfg.service.run_id, "actor-1", 10**9, sim.core.active.iteration, "evaluation", 0, owed[0])
     sim.feed(sim.core.report(r, sim.now))
     assert sim.drops["not_owed"] == 1 and "actor-1" not in sim.core.suspended
+
+
+def test_a_flood_of_stale_reports_is_worked_off_in_turns_and_writes_no_state_file_per_report() -> None:
+    """Free-running actors flood the coordinator (about 1,000 reports/s measured, most of a phase that
+    has ended). Drained whole under the core's lock, such a backlog held the lock for tens of seconds:
+    no tick, and the callbacks waiting for the lock stalled the coordinator's Zenoh session until its
+    link's lease expired, losing the evaluation reports in flight (the run waited for them for good).
+    The loop works a backlog off in turns (at least one report each, then the tick), and only a counted
+    report asks for the state file and its fsync."""
+    sim = Sim("service.max_lag_steps=0")
+    assert sim.core.svc.free_running and (sim.core.clock.iteration, sim.core.clock.phase) == (0, "adversary")
+    backlog: queue.Queue[EpisodeReport] = queue.Queue()
+    for i in range(500):  # episodes of a phase the clock is not in: received, not counted
+        backlog.put(_report(sim.cfg.service.run_id, "actor-0", i, 0, "protagonist", 8 * (i + 1)))
+    persists: list[bool] = []
+
+    def handle(r: EpisodeReport) -> None:
+        persists.append(sim.feed(sim.core.report(r, sim.now)).persist)  # type: ignore[union-attr]
+
+    assert _work_off(backlog, handle, budget_s=0.0) is True  # one report, then the tick: the rest waits
+    assert len(persists) == 1 and backlog.qsize() == 499
+    assert _work_off(backlog, handle, budget_s=60.0) is False  # a long enough turn works off all of it
+    assert len(persists) == 500 and not any(persists)
+    assert sim.core.totals["uncounted"] == 500 and sim.core.totals["counted"] == 0
+    assert _work_off(queue.Queue(), handle, budget_s=0.0) is False  # nothing queued: nothing done
+    handle(_report(sim.cfg.service.run_id, "actor-0", 500, 0, "adversary", 4008))
+    assert persists[-1] is True and sim.core.totals["counted"] == 1  # a count is persisted at once

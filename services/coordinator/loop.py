@@ -3,10 +3,11 @@
 The core (``state.py``) holds the phase clock, membership, tickets, credits, leases, evaluation rounds
 and counts, and decides everything; it sees no Zenoh, no thread and no clock. This loop is the wiring:
 the Zenoh callbacks decode-or-drop what arrives; episode reports and liveliness changes are queued for
-the loop, which ticks every ~20 ms (``receive -> core -> publish``); the queryables (phase, weights for
-late joiners, tickets, status) answer from the core under one lock. What the core decides is carried
-out by :func:`_carry_out`: log lines, ``metrics.jsonl`` (and TensorBoard), announcements on ``phase``,
-``evaluations.json``, ``coordinator_state.json``.
+the loop, which ticks every ~20 ms (``receive -> core -> publish``; a backlog of reports is worked off in
+turns of at most :data:`TURN_S`, each followed by the tick); the queryables (phase, weights for late
+joiners, tickets, status) answer from the core under one lock, which no turn holds for long. What the
+core decides is carried out by :func:`_carry_out`: log lines, ``metrics.jsonl`` (and TensorBoard),
+announcements on ``phase``, ``evaluations.json``, ``coordinator_state.json``.
 
 - **Files**: ``metrics.jsonl``, ``coordinator_state.json`` (the clock, counts and seq, written
   atomically at every count so a restart resumes: small, compact), ``evaluations.json`` (at every
@@ -44,6 +45,16 @@ from services.guard import network_shapes, weights_fit
 from services.runtime import Every, ServiceArgs, env_dims, log, stop_event, write_json_atomic
 
 TICK_S = 0.02
+TURN_S = 0.05
+"""Longest the loop works off queued episode reports under the core's lock before it ticks and lets the
+callbacks and queryables have the lock; a backlog is worked off turn after turn, without the tick's
+sleep. Drained whole, a flood's backlog (free-running actors sent about 1,000 reports/s; the coordinator,
+then writing its state file per report, worked off 100-300/s on a loaded machine) held the lock for tens of
+seconds: no heartbeat, no evaluation starts handed out, and every callback that takes the lock (the
+learners' statuses, 20/s each) waited until its Zenoh queue (256 samples) was full; then the session's
+receive thread waited too, the link's 1 s lease expired (``RUST_LOG=zenoh_transport=debug``: ``expired
+after 1000 milliseconds``, while the main loop sat in the drain) and what was on its way to the
+coordinator was lost, evaluation reports included: the round waited for them for good."""
 
 
 def run(args: ServiceArgs) -> int:
@@ -188,9 +199,8 @@ def run(args: ServiceArgs) -> int:
                         joined = kind == zenoh.SampleKind.PUT
                         event = core.member_joined if joined else core.member_left
                         carry_out(event(service, process_id, time.time()))
-                    for r in _drain(reports):
-                        carry_out(core.report(r, time.time()))  # announces a phase change at once
-                    carry_out(core.tick(time.time()))
+                    backlog = _work_off(reports, lambda r: carry_out(core.report(r, time.time())), TURN_S)
+                    carry_out(core.tick(time.time()))  # (a report that changes the phase announces it at once)
                     code = core.exit_code(time.time())
                     carry_out(core.take())
                 if every_flush():
@@ -198,7 +208,8 @@ def run(args: ServiceArgs) -> int:
                 if code is not None:
                     exit_code = code
                     break
-                time.sleep(TICK_S)
+                if not backlog:
+                    time.sleep(TICK_S)
             with lock:
                 if core.finished:
                     finish(run_dir, cfg, core.evaluations, core.totals, core.counts, eval_env, say,
@@ -212,6 +223,19 @@ def run(args: ServiceArgs) -> int:
             time.sleep(svc.linger_s)
             token.undeclare()
     return exit_code
+
+
+def _work_off(q: queue.Queue[Any], handle: Any, budget_s: float) -> bool:
+    """``handle`` what ``q`` holds, for at most ``budget_s`` (at least one item): True when some is left."""
+    deadline = time.monotonic() + budget_s
+    while True:
+        try:
+            item = q.get_nowait()
+        except queue.Empty:
+            return False
+        handle(item)
+        if time.monotonic() >= deadline:
+            return not q.empty()
 
 
 def _drain(q: queue.Queue[Any]) -> list[Any]:

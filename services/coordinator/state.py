@@ -329,7 +329,11 @@ class CoordinatorState:
                 self._open_eval(now)
             self._issue_tickets()  # none while evaluating
             self._announce(now)  # at once: actors tag their next steps with the new phase
-        self._out.persist = True
+        # At every count (a restart resumes from it); an uncounted report's totals and metrics line go
+        # with the next state file (a resume truncates the lines after it). A state file (and its fsync)
+        # per report was 3.6 ms of the 3.7 ms an uncounted report cost (decoded, counted, its metrics
+        # line: 0.05 ms), so a coordinator flooded by free-running actors fell behind them.
+        self._out.persist = counted
         return self._take()
 
     def learner_status_received(self, msg: Status, now: float) -> Decisions:
