@@ -51,11 +51,20 @@ def mlp_layers(arrays: Mapping[str, np.ndarray]) -> list[tuple[np.ndarray, np.nd
 
 
 def mlp_forward(layers: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
-    """``x @ w + b`` per layer, ReLU between layers."""
+    """``x @ w + b`` per layer, ReLU between layers (bias and ReLU in place: one new array a layer)."""
     for w, b in layers[:-1]:
-        x = np.maximum(x @ w + b, 0.0)
+        x = x @ w
+        x += b
+        np.maximum(x, 0.0, out=x)
     w, b = layers[-1]
-    return x @ w + b
+    x = x @ w
+    x += b
+    return x
+
+
+def _clip_log_std(log_std: np.ndarray) -> np.ndarray:
+    """``np.clip`` to ``[LOG_STD_MIN, LOG_STD_MAX]`` without its Python wrappers (same values, NaN kept)."""
+    return np.minimum(np.maximum(log_std, LOG_STD_MIN), LOG_STD_MAX)
 
 
 def _as_batch(obs: np.ndarray, obs_dim: int) -> np.ndarray:
@@ -83,7 +92,7 @@ class NumpyPolicy:
         """Mean and clipped log-std of the Gaussian before tanh, each ``(n, act_dim)``."""
         out = mlp_forward(self.layers, _as_batch(obs, self.obs_dim))
         mean, log_std = out[:, : self.act_dim], out[:, self.act_dim :]
-        return mean, np.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+        return mean, _clip_log_std(log_std)
 
     def act(
         self,
@@ -98,14 +107,17 @@ class NumpyPolicy:
         is standard normal, drawn from ``rng`` (default: this policy's own generator) unless given --
         passing the same ``noise`` to ``SACAgent.act`` gives the same actions (the parity test does).
         """
+        # An actor calls this once an env step: the deterministic path skips the log-std it does not use.
         with np.errstate(over="ignore", invalid="ignore"):  # see below
-            mean, log_std = self.distribution(obs)
+            out = mlp_forward(self.layers, _as_batch(obs, self.obs_dim))
+            mean = out[:, : self.act_dim]
             if deterministic:
                 u = mean
             else:
                 if noise is None:
                     noise = (self.rng if rng is None else rng).standard_normal(mean.shape, dtype=np.float32)
-                u = mean + np.exp(log_std) * np.asarray(noise, dtype=np.float32).reshape(mean.shape)
+                std = np.exp(_clip_log_std(out[:, self.act_dim :]))
+                u = mean + std * np.asarray(noise, dtype=np.float32).reshape(mean.shape)
             action = np.tanh(u)
         # Finite weights can still overflow float32 (inf - inf = NaN inside the net): an action the policy
         # cannot say is 0, the middle of the box, so an actor never steps, stores or sends a NaN
