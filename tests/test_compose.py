@@ -36,6 +36,7 @@ from common.service_config import load_service_config
 from common.zenoh_session import ZenohConfig, endpoint, open_session
 from services.launch import query_status
 from tests.conftest import free_port
+from tests.test_service import check_replay_exactly_once
 
 ROOT = Path(__file__).resolve().parents[1]
 COMPOSE_FILE = ROOT / "deploy" / "compose.yaml"
@@ -537,7 +538,8 @@ def test_chaos_kills_of_every_service_and_an_actor_partition_leave_the_run_compl
     """During one compose run: a crash (SIGKILL) of an actor, each learner, the coordinator and the router, and
     an actor cut off its network for 5 s, in a random order (seeded) at random moments, each only while
     the run is under way. compose's `restart: on-failure` restarts what was killed; the run completes, its
-    counts exact, every restart counted by Docker and visible in the run's metrics."""
+    counts exact, its replays hold every transition they got once with no batch missing, every restart
+    counted by Docker and visible in the run's metrics."""
     import random
 
     rng = random.Random(int(os.environ.get("ARL_CHAOS_SEED", "5")))
@@ -585,6 +587,10 @@ def test_chaos_kills_of_every_service_and_an_actor_partition_leave_the_run_compl
     took = time.monotonic() - t0
     run_dir = project.results(tmp_path)
     check_run_dir(run_dir, expected_counts(project.resolved()))
+    # Exactly once through it all: each learner's replay holds what it ingested, no row twice, and no batch
+    # lost in transit (a partition's and the router's losses were sent again). The actors' own counts are
+    # not compared: a SIGKILLed actor logs none.
+    check_replay_exactly_once(run_dir, actors_logged=False)
     by_name = {c["Name"].lstrip("/"): c for c in containers}
     for fault, name in done:
         state = by_name[name]

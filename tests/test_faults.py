@@ -106,13 +106,17 @@ def test_batches_lost_in_a_router_outage_are_sent_again_and_the_replay_holds_eac
     putting batches while it is gone, and those are lost in transit. Their learners' status shows the
     holes (``info.received``); the actors send those batches again: counts exact, and every transition
     any actor sent is in its learner's replay exactly once, no seq gap left."""
-    overrides = ["arl.iterations=2", "arl.adversary_episodes=8", "arl.protagonist_episodes=8",
+    overrides = ["arl.iterations=2", "arl.adversary_episodes=8", "arl.protagonist_episodes=16",
                  "env.kwargs.horizon=400", f"env.kwargs.layout={json.dumps(SNAKE)}", "service.batch_transitions=32",
                  "service.max_lag_steps=20000", "protagonist.buffer_size=100000", "adversary.buffer_size=100000",
                  "protagonist.updates_per_step=0.2", "adversary.updates_per_step=0.2"]
     with Stepping("actor-0", "protagonist") as stepping:
+        # Two episodes of the phase counted first: the actors hold their tickets' ids (fetched by a query,
+        # which an outage at the phase's start would hold up, so that nothing is stepped or lost) and are
+        # inside their next episodes, with most of the phase's 16 still to run (at 8, a phase could end
+        # within the outage: 1 run in 3 lost nothing).
         proc = run_with_router_restart(tmp_path, SMOKE, overrides, 1, outage_s=1.5, phases=("protagonist",),
-                                       ready=stepping, outages=2)
+                                       in_phase=2, ready=stepping, outages=2)
     summary = check_complete_run(tmp_path, proc, tickets=False)  # a ticket given up in the flap may run twice
     assert summary["episodes"]["duplicates"] == 0
     assert resent(tmp_path, "lost") > 0, "nothing was lost in the outage: the test proves nothing"

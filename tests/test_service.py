@@ -87,9 +87,11 @@ def transitions_sent(out: Path) -> int:
     return total
 
 
-def check_replay_exactly_once(out: Path) -> dict[str, int]:
+def check_replay_exactly_once(out: Path, actors_logged: bool = True) -> dict[str, int]:
     """Every transition any actor sent is in its learner's replay (the newest checkpoint set), none twice,
-    no seq gap left. Returns the replay's size per role."""
+    no seq gap left. Returns the replay's size per role. ``actors_logged=False`` where the actors' logs are
+    not in ``out`` (compose) or not whole (a SIGKILLed actor logs no final count): the replays are then
+    checked against the learners' own counts and seqs only."""
     from common.sac.arrays import load_npz
 
     sizes = {}
@@ -101,7 +103,8 @@ def check_replay_exactly_once(out: Path) -> dict[str, int]:
         assert len(rows) == counters["ingested"], role
         assert counters["seq_gaps"] == 0, role
         sizes[role] = len(rows)
-    assert sum(sizes.values()) == transitions_sent(out)
+    if actors_logged:
+        assert sum(sizes.values()) == transitions_sent(out)
     return sizes
 
 
