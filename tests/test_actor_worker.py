@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from bench.transport import random_policy_arrays
 from common.arl.episode import ADVERSARY, PROTAGONIST, Episode, run_episode
 from common.envs.factory import make_env
 from common.messages import RunShape, TransitionBatch, Weights, decode_as, encode
@@ -139,21 +140,11 @@ class _Host:
         pass
 
 
-def _policy_arrays(obs_dim: int, act_dim: int, hidden: list[int]) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(0)
-    dims = [obs_dim, *hidden, 2 * act_dim]
-    out = {}
-    for i in range(len(dims) - 1):
-        out[f"weights.{i}"] = (rng.standard_normal((dims[i], dims[i + 1])) * 0.1).astype(np.float32)
-        out[f"biases.{i}"] = np.zeros(dims[i + 1], np.float32)
-    return out
-
-
 def test_a_worker_steps_its_episodes_and_reports_what_each_episode_says_of_its_end() -> None:
     cfg = load_service_config(SMOKE)
     env = make_env(cfg.env)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    host = _Host(_policy_arrays(obs_dim, act_dim, cfg.protagonist.hidden),
+    host = _Host(random_policy_arrays(obs_dim, act_dim, cfg.protagonist.hidden, seed=0),
                  [TrainJob(0, "adversary", 100 + i) for i in range(6)])
     gate = StepGate(1)
     gate.announce("adversary", 0, None)
@@ -175,7 +166,8 @@ def test_a_worker_gives_its_episode_up_when_an_evaluation_begins_mid_episode() -
     cfg = load_service_config(SMOKE)
     env = make_env(cfg.env)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    host = _Host(_policy_arrays(obs_dim, act_dim, cfg.protagonist.hidden), [TrainJob(0, "protagonist", 7)])
+    host = _Host(random_policy_arrays(obs_dim, act_dim, cfg.protagonist.hidden, seed=0),
+                 [TrainJob(0, "protagonist", 7)])
     gate = StepGate(1)
     gate.announce("protagonist", 0, 1)  # one step of credit, then it waits; then the evaluation comes
     timer = threading.Timer(0.3, lambda: gate.announce("evaluation", 0, 1))
