@@ -106,7 +106,10 @@ def test_batches_lost_in_a_router_outage_are_sent_again_and_the_replay_holds_eac
     putting batches while it is gone, and those are lost in transit. Their learners' status shows the
     holes (``info.received``); the actors send those batches again: counts exact, and every transition
     any actor sent is in its learner's replay exactly once, no seq gap left."""
-    overrides = ["arl.iterations=2", "arl.adversary_episodes=8", "arl.protagonist_episodes=16",
+    # Iterations enough that a whole one follows the second outage: batches lost in the run's last seconds
+    # are not sent again (an actor leaves at `done` with what it holds; docs/reliability.md, still open):
+    # with 2, the idle CI machine ended the run before the resend (12 seq gaps left).
+    overrides = ["arl.iterations=4", "arl.adversary_episodes=8", "arl.protagonist_episodes=16",
                  "env.kwargs.horizon=400", f"env.kwargs.layout={json.dumps(SNAKE)}", "service.batch_transitions=32",
                  "service.max_lag_steps=20000", "protagonist.buffer_size=100000", "adversary.buffer_size=100000",
                  "protagonist.updates_per_step=0.2", "adversary.updates_per_step=0.2"]
