@@ -24,7 +24,7 @@ depend on what each protagonist learns, so the updates are equal in rule, not to
 
     .venv/bin/python bench/e2e.py                    # 4,000 episodes each (minutes)
     .venv/bin/python bench/e2e.py --iterations 50    # 1,000 episodes each
-    .venv/bin/python bench/e2e.py --quick            # 2 iterations, learning from 256 transitions
+    .venv/bin/python bench/e2e.py --quick            # 2 iterations, learning from 32 transitions
 """
 
 from __future__ import annotations
@@ -56,8 +56,8 @@ from common.sac.config import SACConfig  # noqa: E402
 from common.service_config import ServiceRunConfig, load_service_config  # noqa: E402
 
 CONFIG = ROOT / "configs" / "maze.yaml"
-QUICK = ["arl.iterations=2", "eval.every_iterations=0", "protagonist.learning_starts=256",
-         "adversary.learning_starts=256"]
+QUICK = ["arl.iterations=2", "eval.every_iterations=0", "protagonist.learning_starts=32",
+         "adversary.learning_starts=32"]
 
 
 def run_ours(config: Path, overrides: list[str], actors: int, out: Path) -> dict[str, Any]:
@@ -240,7 +240,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--config", type=Path, default=CONFIG)
     parser.add_argument("--iterations", type=int, default=None, help="arl.iterations (default: the config's, 200)")
     parser.add_argument("--actors", type=int, default=2, help="arl run's actors (default 2)")
-    parser.add_argument("--quick", action="store_true", help="2 iterations, learning from 256 transitions")
+    parser.add_argument("--quick", action="store_true", help="2 iterations, learning from 32 transitions")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="a config override (both)")
     args = parser.parse_args(argv)
     overrides = [*(QUICK if args.quick else []), *args.set]

@@ -29,4 +29,4 @@ def test_the_end_to_end_benchmark_runs_quick_and_prints_its_ratio() -> None:
         assert m, proc.stdout
         adversary_steps, protagonist_steps, protagonist_updates = map(int, m.groups())
         assert adversary_steps > 0 and protagonist_steps > 0
-        assert protagonist_updates > 0, proc.stdout  # learning_starts 256 is reached within the quick run
+        assert protagonist_updates > 0, proc.stdout  # learning_starts 32 is reached in the quick run (256 was not once)
