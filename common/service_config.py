@@ -17,6 +17,10 @@ from common.keys import is_valid_id
 from common.messages import DEFAULT_LIMITS, Limits, RunShape
 from common.zenoh_session import ZENOH_HEADROOM, ZenohConfig
 
+DONE_WAIT_MAX_S = 50.0
+"""Largest ``service.done_wait_s``: the coordinator waits this long and 10 s more for every process to leave
+once the run is done (``services.coordinator.state.EXIT_TIMEOUT_S``)."""
+
 
 @dataclass
 class RobotConfig:
@@ -164,6 +168,11 @@ class ServiceConfig:
         How often each process publishes its status (the coordinator's credits follow the learners').
     linger_s:
         How long a process keeps its session open after its last put (a closing session drops what is queued).
+    done_wait_s:
+        Longest an actor stays once the run is done, for its learners to confirm they hold every batch it
+        sent (their final checkpoint set, or their ``received`` watermark), sending again what they show
+        missing or what a learner restarted in the run's last seconds lost; it leaves as soon as they do.
+        0: leave at once.
     max_message_bytes:
         Largest message any receiver accepts (the codec's limit; Zenoh's is set a little above it).
     credentials:
@@ -200,6 +209,7 @@ class ServiceConfig:
     batch_transitions: int = 256
     status_every_s: float = 0.1
     linger_s: float = 1.0
+    done_wait_s: float = 30.0
     max_message_bytes: int = DEFAULT_LIMITS.max_message_bytes
     credentials: str | None = None
     insecure: bool = False
@@ -238,6 +248,9 @@ class ServiceConfig:
                           f"got {self.resend_after_s}")
         if self.linger_s < 0:
             errors.append(f"linger_s: must be 0 or more, got {self.linger_s}")
+        if not 0 <= self.done_wait_s <= DONE_WAIT_MAX_S:
+            errors.append(f"done_wait_s: must be in [0, {DONE_WAIT_MAX_S:g}] (the coordinator waits "
+                          f"{DONE_WAIT_MAX_S:g} s for everyone to leave), got {self.done_wait_s}")
         if not 4096 <= self.max_message_bytes <= DEFAULT_LIMITS.max_message_bytes:
             errors.append(f"max_message_bytes: must be in [4096, {DEFAULT_LIMITS.max_message_bytes}]")
         if self.credentials is not None and not path_is("dir", self.credentials):

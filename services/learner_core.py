@@ -60,6 +60,10 @@ MAX_ACTORS_SHOWN = 1024
 """Most actors (the latest to send) whose ingested count the status carries (``ingested_by_actor``)."""
 DRAIN_S = 1.0
 """After ``done``: how long without a transition before the learner's work is over."""
+RESTARTED_DRAIN_S = 5.0
+"""... and at least this long after the learner started: one restarted in a run's last seconds (or after
+its end) waits for the actors, which stay at ``done`` until it confirms it holds what they sent
+(``service.done_wait_s``), to send it again what its checkpoint set lacked."""
 STALENESS_KEPT = 1000
 """Transitions whose staleness (versions behind, at ingest) the status's mean and max are over."""
 RATE_WINDOW_S = 2.0
@@ -161,6 +165,7 @@ class LearnerCore:
         self.since_publish = 0
         self.since_checkpoint = 0
         self.last_ingest = 0.0
+        self.started_at = -float("inf")  # (start() sets it)
         self.next_republish = 0.0
         self.next_status = 0.0
 
@@ -227,6 +232,7 @@ class LearnerCore:
     def start(self, now: float) -> Turn:
         """The loop begins: publish the current version (0, or the resumed one, or above the run's)."""
         self.last_ingest = now
+        self.started_at = now
         self.next_republish = now + REPUBLISH_S
         return Turn(logs=[f"ready: obs_dim {self.obs_dim}, act_dim {self.act_dim}, "
                           f"updates_per_step {self.sac.updates_per_step}"], weights=self._weights())
@@ -263,7 +269,7 @@ class LearnerCore:
             self.rates = {"updates": self._update_rate(now, c.updates), "ingest": self._ingest_rate(now, c.ingested)}
             turn.status = True
         turn.finished = (phase is not None and phase.phase == DONE and self.idle() and queued == 0
-                         and now - self.last_ingest > DRAIN_S)
+                         and now - self.last_ingest > DRAIN_S and now - self.started_at > RESTARTED_DRAIN_S)
         return turn
 
     def stop(self) -> Turn:
@@ -282,7 +288,8 @@ class LearnerCore:
                                 "staleness_mean": float(np.mean(st)) if st else 0.0,
                                 "staleness_max": int(max(st)) if st else 0},
                       dropped=self.drops.snapshot(),
-                      info={**self.info, "role": self.role, "losses": dict(self.learner.last_losses),
+                      info={**self.info, "role": self.role, "phase": None if self.phase is None else self.phase.phase,
+                            "losses": dict(self.learner.last_losses),
                             "ingested_by_actor": dict(list(self.by_actor.items())[-MAX_ACTORS_SHOWN:]),
                             "incarnation": self.incarnation,
                             # per actor, the last batch seq its newest checkpoint set holds (with every

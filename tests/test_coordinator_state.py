@@ -48,6 +48,7 @@ class Sim:
         self.backlog = 0.0
         self.ingested = BIG
         self.by_actor: dict[str, int] = {}
+        self.ran: set[tuple[str, int, int]] = set()  # (actor, eval_round, index) it ran (Sim.run_starts)
         self.feed(self.core.start(self.now))
         for name in self.core.learners:
             self.feed(self.core.member_joined(name, name, self.now))
@@ -107,6 +108,25 @@ class Sim:
             r = _report(self.cfg.service.run_id, actor, 10**9 + next(self.episodes), active.iteration,
                         "evaluation", self.steps[actor], index)
             self.feed(self.core.report(r, self.now))
+
+    def run_starts(self, actor: str, lose: bool | set[int] = False) -> int:
+        """Run the evaluation starts ``actor`` owes as an actor does: each ``(eval_round, index)`` once
+        (it remembers what it ran); ``lose``: their reports (or those of these indices) are lost on the
+        way. How many it ran."""
+        active = self.core.active
+        if active is None or active.version is None:
+            return 0
+        ran = 0
+        for index in list(active.owed.get(actor, ())):
+            if (actor, active.number, index) in self.ran:
+                continue
+            self.ran.add((actor, active.number, index))
+            ran += 1
+            if not (lose is True or (isinstance(lose, set) and index in lose)):
+                r = _report(self.cfg.service.run_id, actor, 10**9 + next(self.episodes), active.iteration,
+                            "evaluation", self.steps[actor], index)
+                self.feed(self.core.report(r, self.now))
+        return ran
 
     def work(self, actors: tuple[str, ...], max_ticks: int = 2000, **tick: Any) -> int:
         """Let ``actors`` do every ticket and start they get until the run is done; the ticks it took."""
@@ -370,8 +390,9 @@ def test_a_late_evaluation_report_is_progress() -> None:
             for t in sim.ids(actor):
                 sim.episode(actor, t)
     owed = list(sim.core.active.owed["actor-1"])
-    while "actor-1" not in sim.core.suspended:
+    while "actor-1" not in sim.core.suspended:  # actor-0 runs its starts, actor-1 is slow with its one
         sim.tick()
+        sim.evaluate("actor-0")
     assert sim.core.active.owed.get("actor-1", []) == []
     r = _report(sim.cfg.service.run_id, "actor-1", 10**9, sim.core.active.iteration, "evaluation", 0, owed[0])
     sim.feed(sim.core.report(r, sim.now))
@@ -403,3 +424,94 @@ def test_a_flood_of_stale_reports_is_worked_off_in_turns_and_writes_no_state_fil
     assert _work_off(queue.Queue(), handle, budget_s=0.0) is False  # nothing queued: nothing done
     handle(_report(sim.cfg.service.run_id, "actor-0", 500, 0, "adversary", 4008))
     assert persists[-1] is True and sim.core.totals["counted"] == 1  # a count is persisted at once
+
+
+# --- a lost report, a round cut short: the work is given again (issue #10) ----------------------------------
+
+def _until_evaluating(sim: Sim) -> None:
+    while sim.core.active is None or sim.core.active.version is None:
+        sim.tick()
+        for actor in list(sim.core.credits):
+            for t in sim.ids(actor):
+                sim.episode(actor, t)
+        assert sim.now < 1100
+
+
+def test_a_lone_actor_whose_report_was_lost_gets_its_work_again() -> None:
+    """Its only ticket's report is lost (a link flap): its lease runs out and, with no other actor to take
+    the ticket, it gets a new one instead of waiting for good; the phase completes, counts exact."""
+    sim = Sim(actors=("actor-0",))
+    sim.tick()
+    sim.tick()
+    lost = sim.ids("actor-0")[0]
+    sim.used.add(lost)  # it ran the episode; the report never arrived
+    sim.steps["actor-0"] += 8
+    for _ in range(int(5 / 0.05) + 4):  # the lease runs out
+        sim.tick()
+    assert sim.core.leases_expired == 1 and sim.core.tickets_expired == 1
+    assert sim.core.suspended == set() and sim.core.outstanding("actor-0") == 1
+    assert sim.ids("actor-0") and lost not in sim.ids("actor-0")  # a new ticket id, not the lost one
+    assert any("no other actor" in line for line in sim.logs)
+    sim.work(("actor-0",))
+    assert dict(sim.core.counts) == sim.expected() and sim.core.totals["uncounted"] == 0
+
+
+def test_evaluation_reports_lost_by_every_actor_are_run_again_under_a_new_round_number() -> None:
+    """Both actors ran their starts and the reports of all but one were lost: neither runs a start twice in
+    one ``eval_round``, so the starts taken back at the leases' end are announced again under a new number
+    (the same actors get them: nobody else is there), and the round completes with the result it kept."""
+    sim = Sim("arl.iterations=1")
+    _until_evaluating(sim)
+    number = sim.core.active.number
+    assert sim.core.active.owed == {"actor-0": [0, 2], "actor-1": [1]}
+    assert sim.run_starts("actor-0", lose={2}) == 2 and sim.run_starts("actor-1", lose=True) == 1
+    sim.tick()
+    while sim.core.eval_starts_expired == 0:
+        assert sim.run_starts("actor-0") + sim.run_starts("actor-1") == 0  # they ran theirs: nothing to do
+        assert sim.now < 1100
+        sim.tick()
+    assert sim.core.eval_starts_expired == 2 and sim.core.leases_expired == 2
+    active = sim.core.active
+    assert active is not None and active.number == number + 1 and list(active.results) == [0]
+    assert sim.core.suspended == set()  # nobody else could take the starts
+    while not sim.core.finished:
+        sim.tick()
+        sim.run_starts("actor-0")
+        sim.run_starts("actor-1")
+        assert sim.now < 1100, "the round waits for good for reports that were lost"
+    ev = sim.core.evaluations[-1]
+    assert ev["round"] == number + 1 and len(ev["per_start"]) == 3 and sum(ev["actors"].values()) == 3
+
+
+def test_a_lone_actor_whose_evaluation_report_was_lost_runs_its_start_again() -> None:
+    sim = Sim("arl.iterations=1", actors=("actor-0",))
+    _until_evaluating(sim)
+    assert sim.run_starts("actor-0", lose=True) == 3
+    while not sim.core.finished:
+        sim.tick()
+        sim.run_starts("actor-0")
+        assert sim.now < 1100, "the round waits for good for reports that were lost"
+    assert sim.core.evaluations[-1]["actors"] == {"actor-0": 3} and sim.core.eval_starts_expired == 3
+    assert sim.core.evaluations[-1]["round"] == 2
+
+
+def test_a_round_cut_short_by_a_coordinator_restart_runs_again_under_a_new_number() -> None:
+    """The actors are still running and remember which starts of the round they ran; the resumed round
+    (its results were not in the state file) is announced under the next number, so they run them again."""
+    sim = Sim("arl.iterations=1")
+    _until_evaluating(sim)
+    number = sim.core.active.number
+    sim.run_starts("actor-0")
+    saved = sim.core.snapshot()
+    again = Sim("arl.iterations=1")
+    again.ran = sim.ran  # the same actors, still running
+    again.core.resume(saved, [])
+    assert again.core.active is not None and again.core.active.number == number + 1
+    again.core.weights_received(again.core.keys.weights("protagonist"), b"", _weights(1))
+    while not again.core.finished:
+        again.tick()
+        again.run_starts("actor-0")
+        again.run_starts("actor-1")
+        assert again.now < 1100, "the resumed round waits for good for starts the actors had run"
+    assert again.core.evaluations[-1]["round"] == number + 1
+    assert again.core.snapshot()["eval"]["rounds"] == number + 1  # the next round opens above it

@@ -54,6 +54,20 @@ def test_a_learner_killed_mid_phase_is_restarted_and_its_replay_holds_every_tran
     check_replay_exactly_once(tmp_path)
 
 
+def test_a_learner_killed_once_the_run_is_done_gets_back_what_its_checkpoint_lacked(tmp_path: Path) -> None:
+    """SIGKILL of the protagonist learner after it saw ``done``, before its final checkpoint set (its last set
+    is old: a checkpoint every 100,000 updates): the supervisor restarts it from that set, and the actors,
+    which stay at ``done`` until their learners confirm they hold every batch sent, send it the rest. The
+    replay holds every transition once; before, the actors had left and what the set lacked was lost."""
+    proc = run_and_kill(tmp_path, ["service.checkpoint_every_updates=100000"], "learner_protagonist",
+                        lambda st: st.info.get("phase") == "done")
+    check_complete_run(tmp_path, proc)
+    restarts = [json.loads(line) for line in (tmp_path / "restarts.jsonl").read_text().splitlines()]
+    assert [(r["service"], r["exit_code"]) for r in restarts] == [("learner_protagonist", -signal.SIGKILL)]
+    assert resent(tmp_path, "restart") > 0, "no actor sent anything again"
+    check_replay_exactly_once(tmp_path)
+
+
 def test_the_coordinator_killed_mid_phase_resumes_its_phase_and_counts_nothing_twice(tmp_path: Path) -> None:
     """SIGKILL in the middle of a phase, with tickets out and episodes counted in it: the supervisor starts
     it again, it resumes its state file (phase, counts, outstanding tickets) where it stood, the actors go on."""
@@ -77,6 +91,34 @@ def test_the_coordinator_killed_mid_phase_resumes_its_phase_and_counts_nothing_t
     assert f"resumed: iteration {killed_at['iteration']}, phase {killed_at['phase']}" in log, log[-2000:]
     check_no_episode_counted_twice(tmp_path)
     check_replay_exactly_once(tmp_path)
+
+
+def test_the_coordinator_killed_in_an_evaluation_round_runs_the_round_again(tmp_path: Path) -> None:
+    """SIGKILL while an evaluation round is being run, with some of its starts reported: the restarted
+    coordinator does not have their results (the state file holds the round, not its results) and the
+    actors, still running, remember which starts of that ``eval_round`` they ran and would not run them
+    again; it announces the round again under the next number, the actors run it, and the run completes."""
+    killed_at: dict[str, Any] = {}
+
+    def ready(st: Status) -> bool:
+        if st.info["phase"] == "evaluation" and st.counters["episodes_eval_episodes"] >= 2:
+            killed_at.update(eval_episodes=st.counters["episodes_eval_episodes"])
+            return True
+        return False
+
+    # a long corridor and a long horizon: an untrained policy's evaluation episodes run their 300 steps, so
+    # a round of its 39 starts lasts long enough to be caught in the middle
+    proc = run_and_kill(tmp_path, ["arl.iterations=2", "env.kwargs.horizon=300", f"env.kwargs.layout={json.dumps(SNAKE)}",
+                                   "service.ticket_lease_s=10"], "coordinator", ready)
+    summary = check_complete_run(tmp_path, proc, tickets=False)
+    assert summary["episodes"]["duplicates"] == 0
+    restarts = [json.loads(line) for line in (tmp_path / "restarts.jsonl").read_text().splitlines()]
+    assert [(r["service"], r["exit_code"]) for r in restarts] == [("coordinator", -signal.SIGKILL)]
+    log = (tmp_path / "logs" / "coordinator.log").read_text()
+    assert "goes on as round 2" in log and "the coordinator restarted" in log, log[-3000:]
+    rounds = [e["round"] for e in json.loads((tmp_path / "evaluations.json").read_text())]
+    assert rounds == [2, 3], rounds  # round 1 was cut short and run again as 2
+    check_no_episode_counted_twice(tmp_path)
 
 
 def test_the_coordinator_state_never_counts_a_metrics_line_a_crash_lost(tmp_path: Path) -> None:

@@ -411,6 +411,16 @@ def run(args: ServiceArgs) -> int:
                 proc.join(5.0)
             if proc.exitcode:
                 say(f"env worker {i} exited with code {proc.exitcode}")
+        # Done: stay until the learners confirm they hold every batch sent (their final checkpoint sets),
+        # sending again what they show missing -- a batch lost in the last seconds, or what a learner
+        # restarted at the end lost -- but no longer than done_wait_s (a learner gone for good).
+        deadline = time.monotonic() + svc.done_wait_s
+        while retain.held() and not stop.is_set() and time.monotonic() < deadline:
+            stop.wait(0.2)
+            resend()
+        if retain.held():
+            say(f"leaving with {retain.held()} batches their learners have not confirmed holding"
+                + ("" if stop.is_set() else f" after {svc.done_wait_s:g} s"))
         waits, wait_s = step_gate.waits
         say(f"stopping: {shared.episodes_reported} episodes, {step_gate.steps} steps, "
             f"{shared.transitions_sent} transitions sent, {waits} waits for credit ({wait_s:.1f} s), "

@@ -44,14 +44,15 @@ from common.arl.schedule import PhaseClock
 from common.keys import RunKeys
 from common.messages import ACTOR_KINDS, DropCounter, EpisodeReport, Phase, PhaseAnnouncement, Status, Tickets, Weights
 from common.roles import ADVERSARY, PROTAGONIST, learner_service, learners_for
-from common.service_config import ServiceRunConfig
+from common.service_config import DONE_WAIT_MAX_S, ServiceRunConfig
 from services.coordinator.evaluation import EVALUATION, EvalRound
 
 SERVICE = "coordinator"
 HANDOVER_TIMEOUT_S = 15.0
 """Longest wait for a learner's final version before evaluating with what is there."""
-EXIT_TIMEOUT_S = 60.0
-"""Longest wait, once done, for learners and actors to leave."""
+EXIT_TIMEOUT_S = DONE_WAIT_MAX_S + 10.0
+"""Longest wait, once done, for learners and actors to leave (an actor may wait ``service.done_wait_s`` for
+its learners to confirm what it sent)."""
 PROGRESS_EVERY_S = 1.0
 """Period of the ``progress`` metrics line."""
 FRESH_STATUS_S = 1.0
@@ -186,8 +187,9 @@ class CoordinatorState:
             self.voided[actor] = issued - self.reported[actor]
         self.eval_rounds = int(saved.get("eval", {}).get("rounds", 0))
         was = saved.get("eval", {}).get("active")
-        if was is not None:  # a round cut short: run it again, from scratch
+        if was is not None:  # a round cut short: run it again, from scratch, under the next number
             self.active = EvalRound(int(was["number"]), int(was["iteration"]), bool(was["final"]), self.starts())
+            self._again(self.active, "the coordinator restarted (its results were not saved)")
         self._log(f"resumed: iteration {self.clock.iteration}, phase {self.clock.phase}, "
                   f"{self.totals['counted']} episodes counted")
         return self._take()
@@ -392,6 +394,7 @@ class CoordinatorState:
         for name in self.learners:
             self.learner_progress_at.setdefault(name, now)
         expired = self._leases(dt, now)
+        expired |= self._readmit()
         if self._grant() | self._issue_tickets() or expired or now >= self.next_announce:
             self._announce(now)
         self._run_eval(now)
@@ -599,6 +602,7 @@ class CoordinatorState:
         if not holding or dt <= 0 or not self._caught_up(now):
             return False
         expired = False
+        starts_before = self.eval_starts_expired
         for actor in holding:
             self.idle[actor] = self.idle.get(actor, 0.0) + dt
             if self.idle[actor] < self._lease_s(actor):
@@ -615,9 +619,34 @@ class CoordinatorState:
                       f"more until it shows progress")
             self._metric("lease", event="expired", actor_id=actor, tickets=tickets, eval_starts=starts)
             expired = True
+        if active is not None and expired and self.eval_starts_expired > starts_before:
+            self._again(active, "evaluation starts were taken back at a lease's end")
         if expired:
             self._issue_tickets()
         return expired
+
+    def _readmit(self) -> bool:
+        """Every admitted actor is suspended and the run still has work: nobody else can take it, so they
+        all get work again (a lone actor whose report was lost in a link flap would otherwise wait for
+        good). One that is really stuck loses it again at its next lease's end; a new actor is preferred
+        as soon as there is one. True if any came back."""
+        if not self.credits or self.finished or any(a not in self.suspended for a in self.credits):
+            return False
+        for actor in sorted(self.credits):
+            self.suspended.discard(actor)
+            self.idle[actor] = 0.0
+            self._metric("lease", event="readmitted", actor_id=actor)
+        self._log(f"no other actor to take the work: {', '.join(sorted(self.credits))} get it again")
+        return True
+
+    def _again(self, active: EvalRound, why: str) -> None:
+        """Announce ``active`` under the next round number, keeping its results: an actor runs each start
+        once per ``eval_round`` (it remembers what it ran, docs/protocol.md section 8), so starts whose
+        reports never came are run again by whoever owes them now."""
+        self.eval_rounds += 1
+        self._log(f"evaluation round {active.number} goes on as round {self.eval_rounds} "
+                  f"({len(active.results)} of {len(active.starts)} starts done): {why}")
+        active.number = self.eval_rounds
 
     def _lease_s(self, actor: str) -> float:
         """How long an actor may hold work without progress: a robot's also waits for its resets, which
