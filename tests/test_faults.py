@@ -4,7 +4,9 @@ and loses nothing: counts exact, no episode counted twice, every transition in i
 from __future__ import annotations
 
 import json
+import os
 import signal
+import time
 from pathlib import Path
 from typing import Any
 
@@ -141,6 +143,32 @@ def test_the_coordinator_state_never_counts_a_metrics_line_a_crash_lost(tmp_path
 
 SNAKE = ["###########", "#S........#", "#########.#", "#.........#", "#.#########", "#........G#", "###########"]
 """A corridor 27 cells long from start to goal: an untrained policy's episode runs to its horizon."""
+
+
+def test_batches_lost_while_a_learner_is_frozen_past_its_link_lease_are_sent_again(tmp_path: Path) -> None:
+    """The protagonist learner SIGSTOPped for 3 s (a hung process, a VM paused) while the actors step inside
+    long protagonist episodes with credit to spare: after the 1 s link lease the router closes its link and
+    what the actors put meanwhile is lost, every time (a router kill on an idle machine sometimes lost
+    nothing). SIGCONT: its session connects again, its status shows the holes, the actors send those
+    batches again; counts exact, every transition any actor sent in its learner's replay once."""
+    def freeze(pid: int) -> None:
+        os.kill(pid, signal.SIGSTOP)
+        time.sleep(3.0)
+        os.kill(pid, signal.SIGCONT)
+
+    overrides = ["arl.iterations=3", "arl.adversary_episodes=4", "arl.protagonist_episodes=16",
+                 "env.kwargs.horizon=400", f"env.kwargs.layout={json.dumps(SNAKE)}", "service.batch_transitions=32",
+                 "service.max_lag_steps=20000", "protagonist.buffer_size=100000", "adversary.buffer_size=100000",
+                 "protagonist.updates_per_step=0.2", "adversary.updates_per_step=0.2"]
+    proc = run_and_kill(tmp_path, overrides, "learner_protagonist",
+                        lambda st: st.info.get("phase") == "protagonist" and st.counters["ingested"] > 400,
+                        act=freeze)
+    summary = check_complete_run(tmp_path, proc, tickets=False)
+    assert summary["episodes"]["duplicates"] == 0
+    assert not (tmp_path / "restarts.jsonl").exists()  # frozen, not killed: nothing restarted
+    assert resent(tmp_path, "lost") > 0, "the freeze lost nothing in transit"
+    sizes = check_replay_exactly_once(tmp_path)
+    print(f"learner frozen: {resent(tmp_path, 'lost')} batches resent, replay {sizes}")
 
 
 def test_batches_lost_in_a_router_outage_are_sent_again_and_the_replay_holds_each_once(tmp_path: Path) -> None:

@@ -14,7 +14,7 @@ from common.arl.learner import RoleLearner
 from common.checkpoint_set import latest_set
 from common.messages import DropCounter, PhaseAnnouncement, TransitionBatch, Weights, encode, seq_start
 from common.service_config import ServiceRunConfig, load_service_config, run_shape
-from services.learner_core import DRAIN_S, UPDATES_PER_TURN, LearnerCore, load_set, save_set
+from services.learner_core import DRAIN_S, RESTARTED_DRAIN_S, UPDATES_PER_TURN, LearnerCore, load_set, save_set
 
 SMOKE = Path(__file__).resolve().parents[1] / "configs" / "smoke.yaml"
 OBS, ACT = 2, 2  # the smoke maze's
@@ -180,7 +180,12 @@ def test_the_work_is_over_once_done_nothing_is_owed_or_queued_and_no_batch_came_
     core.ingest(msg, data, T0)
     core.phase_applied(announcement("done", seq=5))
     assert not core.work(T0 + 0.1, 0).finished  # still within DRAIN_S of the last batch
-    assert not core.work(T0 + DRAIN_S + 0.1, 1).finished  # a batch is queued
-    assert core.work(T0 + DRAIN_S + 0.2, 0).finished and core.idle()
+    assert not core.work(T0 + DRAIN_S + 0.1, 0).finished  # within RESTARTED_DRAIN_S of its start
+    late = T0 + RESTARTED_DRAIN_S  # (a learner restarted at the end waits for the actors' resends)
+    msg, data = batch("a0", 1, 4)
+    core.ingest(msg, data, late)
+    assert not core.work(late + DRAIN_S - 0.1, 0).finished  # within DRAIN_S of the last batch
+    assert not core.work(late + DRAIN_S + 0.1, 1).finished  # a batch is queued
+    assert core.work(late + DRAIN_S + 0.2, 0).finished and core.idle()
     last = core.stop()
-    assert last.checkpoint and last.status and last.logs[0].startswith("stopping: 4 transitions ingested")
+    assert last.checkpoint and last.status and last.logs[0].startswith("stopping: 8 transitions ingested")

@@ -281,10 +281,15 @@ def test_updates_per_transition_do_not_depend_on_the_number_of_actors(tmp_path: 
 
 
 @pytest.mark.slow
+def sigkill(pid: int) -> None:
+    os.kill(pid, signal.SIGKILL)
+
+
 def run_and_kill(out: Path, overrides: list[str], service: str, ready: Callable[[Status], bool],
-                 config: Path = SMOKE) -> subprocess.CompletedProcess[str]:
-    """``arl run config`` (the smoke config) with ``overrides``; SIGKILL the first process of ``service`` whose
-    status makes ``ready`` true (asked as the read-only observer, as `arl status`); wait for the run."""
+                 config: Path = SMOKE, act: Callable[[int], None] = sigkill) -> subprocess.CompletedProcess[str]:
+    """``arl run config`` (the smoke config) with ``overrides``; SIGKILL (or ``act`` on) the first process of
+    ``service`` whose status makes ``ready`` true (asked as the read-only observer, as `arl status`); wait
+    for the run."""
     args = [sys.executable, "-m", "common.cli", "run", str(config), "--out", str(out), "--quiet"]
     for item in overrides:
         args += ["--set", item]
@@ -301,7 +306,7 @@ def run_and_kill(out: Path, overrides: list[str], service: str, ready: Callable[
             while killed is None and time.monotonic() < deadline:
                 for st in query_status(session, keys, service, timeout_s=0.5):
                     if killed is None and ready(st):
-                        os.kill(int(st.info["pid"]), signal.SIGKILL)
+                        act(int(st.info["pid"]))
                         killed = st
                 time.sleep(0.05)
         assert killed is not None, f"no {service} process got going"
