@@ -9,10 +9,9 @@ other exception, never a hang. ``python bench/fuzz.py`` runs the full million ca
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 import math
 import re
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -33,16 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SMOKE = ROOT / "configs" / "smoke.yaml"
 
 
-def _bench_fuzz() -> Any:
-    spec = importlib.util.spec_from_file_location("bench_fuzz", ROOT / "bench" / "fuzz.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
-FUZZ = _bench_fuzz()
+FUZZ: Any = importlib.import_module("bench.fuzz")  # (bench/ is a namespace package beside tests/)
 SHAPE: RunShape = FUZZ.SHAPE
 VALID = FUZZ.valid_messages(np.random.default_rng(0))
 WIRES = [msgpack.unpackb(encode(m), raw=False) for m in VALID]

@@ -10,9 +10,8 @@ about 45 s of load and 90 s in all on the 2-core development machine (docs/relia
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -25,16 +24,7 @@ PER_CLASS = 10_000
 ITERATIONS = 130  # outlasts the load here, with room (it says so when it does not)
 
 
-def _bench_hostile() -> Any:
-    spec = importlib.util.spec_from_file_location("bench_hostile", ROOT / "bench" / "hostile.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # its dataclasses look their module up
-    spec.loader.exec_module(module)
-    return module
-
-
-HOSTILE = _bench_hostile()
+HOSTILE: Any = importlib.import_module("bench.hostile")  # (bench/ is a namespace package beside tests/)
 
 
 @pytest.mark.slow
