@@ -379,5 +379,5 @@ def load_set(core: LearnerCore, ckpt_dir: Path) -> str | None:
     return core.restore(json.loads(found.file("learner.json").read_text()), buffer, str(found.path))
 
 
-__all__ = ["DRAIN_S", "REPUBLISH_S", "RESTARTED_DRAIN_S", "UPDATES_PER_TURN", "Counters", "LearnerCore", "Snapshot", "Turn", "load_set",
-           "save_set"]
+__all__ = ["DRAIN_S", "REPUBLISH_S", "RESTARTED_DRAIN_S", "UPDATES_PER_TURN", "Counters", "LearnerCore", "Snapshot",
+           "Turn", "load_set", "save_set"]

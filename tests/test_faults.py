@@ -110,8 +110,9 @@ def test_the_coordinator_killed_in_an_evaluation_round_runs_the_round_again(tmp_
 
     # a long corridor and a long horizon: an untrained policy's evaluation episodes run their 300 steps, so
     # a round of its 39 starts lasts long enough to be caught in the middle
-    proc = run_and_kill(tmp_path, ["arl.iterations=2", "env.kwargs.horizon=300", f"env.kwargs.layout={json.dumps(SNAKE)}",
-                                   "service.ticket_lease_s=10"], "coordinator", ready)
+    proc = run_and_kill(tmp_path, ["arl.iterations=2", "env.kwargs.horizon=300",
+                                   f"env.kwargs.layout={json.dumps(SNAKE)}", "service.ticket_lease_s=10"],
+                        "coordinator", ready)
     summary = check_complete_run(tmp_path, proc, tickets=False)
     assert summary["episodes"]["duplicates"] == 0
     restarts = [json.loads(line) for line in (tmp_path / "restarts.jsonl").read_text().splitlines()]
