@@ -83,10 +83,19 @@ def _operator(args: argparse.Namespace) -> int:
 def _credentials(args: argparse.Namespace) -> int:
     from common.credentials import make_credentials
 
-    out = make_credentials(args.folder, args.owner)
-    print(f"arl credentials: one password per role in {out} (files 0600); give every process "
-          f"--set service.credentials={out}")
+    out = make_credentials(args.folder, args.owner, args.actors, args.hardware_actors)
+    own = [*args.actors, *args.hardware_actors]
+    print(f"arl credentials: one password per role{', and per actor ' + ', '.join(own) if own else ''} in {out} "
+          f"(files 0600); give every process --set service.credentials={out}")
     return 0
+
+
+def _actor_id(text: str) -> str:
+    from common.keys import is_valid_id
+
+    if not is_valid_id(text):
+        raise argparse.ArgumentTypeError(f"{text!r} is not an id (1-64 characters of [A-Za-z0-9._-])")
+    return text
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -130,6 +139,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("folder", help="where the files go (made 0700; files 0600)")
     p.add_argument("--owner", type=int, default=None, metavar="UID",
                    help="give the files to this uid (needs root; e.g. 10001, the images' user)")
+    p.add_argument("--actors", nargs="+", default=[], metavar="ID", type=_actor_id,
+                   help="also a principal of its own for each of these actor ids (it may publish only under "
+                        "its id; the actor started with --id ID uses it)")
+    p.add_argument("--hardware-actors", nargs="+", default=[], metavar="ID", type=_actor_id,
+                   help="the same for hardware actors (--robot)")
     p.set_defaults(func=_credentials)
 
     p = sub.add_parser("report", help="draw the figures of a run, or of a set of runs, from their saved files")

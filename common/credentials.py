@@ -10,6 +10,15 @@ read-only tools (``arl status``, the launcher's progress line), and the robot's 
 
     coordinator  learner_protagonist  learner_adversary  actor  observer  hardware_actor  robot  operator
 
+and, optionally, one per actor id (``arl run`` makes them for its actors; ``arl credentials DIR --actors
+ID...``): ``actor.<id>`` (``hardware_actor.<id>`` for a hardware actor) may do what ``actor``
+(``hardware_actor``) may, but only under its own id: publish ``transitions/<role>/<id>``, ``episodes/<id>``,
+ask ``tickets/<id>``, serve ``status/actor/<id>``, declare ``alive/actor/<id>``. So its credentials cannot
+publish under another actor's id. The shared ``actor`` principal stays for replicas scaled from one
+credential (compose ``--scale actor=N``), and can. Which one an actor process uses is
+:func:`actor_principal`: its own where the folder holds its password file, else the shared one. The
+router grants an ``actor.<id>`` its permissions because the dictionary lists that user.
+
 Every principal may engage the run's e-stop (``estop/engage``); only ``operator`` may release it.
 
 A process authenticates as its principal (Zenoh ``transport/auth/usrpwd``: :func:`client_overrides`);
@@ -32,10 +41,11 @@ import contextlib
 import os
 import secrets
 import stat
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, Final
 
-from common.keys import RunKeys
+from common.keys import RunKeys, is_valid_id, validate_id
 from common.roles import ROLES, learner_service
 
 PRINCIPALS: Final = ("coordinator", "learner_protagonist", "learner_adversary", "actor", "observer",
@@ -43,6 +53,9 @@ PRINCIPALS: Final = ("coordinator", "learner_protagonist", "learner_adversary", 
 """The Zenoh users of a run: one per role, ``observer`` (read-only), and for robots (docs/robot.md):
 ``hardware_actor`` (an actor that may also command the robot), ``robot`` (a robot driver) and
 ``operator`` (the person's tools: reset confirmations and the e-stop's release)."""
+
+ACTOR_KINDS: Final = ("actor", "hardware_actor")
+"""The shared principals that have a per-actor form ``<kind>.<actor_id>``."""
 
 DICTIONARY: Final = "passwords"
 """The router's user/password dictionary file in a credentials folder."""
@@ -56,21 +69,52 @@ def password_file(folder: str | Path, principal: str) -> Path:
     return Path(folder) / f"{principal}.password"
 
 
-def make_credentials(folder: str | Path, owner: int | None = None) -> Path:
+def own_principal(actor_id: str, hardware: bool = False) -> str:
+    """The principal of actor ``actor_id`` alone: ``actor.<id>`` (``hardware_actor.<id>``)."""
+    return f"{ACTOR_KINDS[hardware]}.{validate_id(actor_id, 'actor id')}"
+
+
+def actor_of_principal(principal: str) -> tuple[str, str] | None:
+    """``(kind, actor_id)`` of a per-actor principal (``kind`` one of :data:`ACTOR_KINDS`), else None."""
+    kind, _, actor_id = principal.partition(".")
+    return (kind, actor_id) if kind in ACTOR_KINDS and is_valid_id(actor_id) else None
+
+
+def actor_principal(folder: str | Path | None, actor_id: str, hardware: bool = False) -> str:
+    """The principal an actor process authenticates as: its own (:func:`own_principal`) where ``folder``
+    holds that password file, else the shared ``actor`` (``hardware_actor``)."""
+    own = own_principal(actor_id, hardware)
+    return own if folder is not None and password_file(folder, own).exists() else ACTOR_KINDS[hardware]
+
+
+def make_credentials(folder: str | Path, owner: int | None = None, actors: Iterable[str] = (),
+                     hardware_actors: Iterable[str] = ()) -> Path:
     """Write fresh random passwords for every principal into ``folder`` (made 0700 if missing; files
-    0600; existing ones are replaced). ``owner``: a uid to give the folder and files to (needs root;
-    for containers that run as another user). Returns the folder."""
+    0600; existing ones are replaced, an earlier actor's own removed), and one per actor id of
+    ``actors`` (``hardware_actors``): their own principals. ``owner``: a uid to give the folder and
+    files to (needs root; for containers that run as another user). Returns the folder."""
     out = Path(folder)
     out.mkdir(parents=True, exist_ok=True)
     os.chmod(out, 0o700)
-    passwords = {p: secrets.token_urlsafe(24) for p in PRINCIPALS}  # 192 bits each, [A-Za-z0-9_-]
+    principals = [*PRINCIPALS, *(own_principal(a) for a in actors), *(own_principal(a, True) for a in hardware_actors)]
+    passwords = {p: secrets.token_urlsafe(24) for p in principals}  # 192 bits each, [A-Za-z0-9_-]
     for principal, password in passwords.items():
         _write_private(password_file(out, principal), password + "\n")
     _write_private(out / DICTIONARY, "".join(f"{p}:{pw}\n" for p, pw in passwords.items()))
+    for stale in out.glob("*.password"):  # an actor's own file of an earlier make: it would pick it, and fail
+        if stale.stem not in passwords and actor_of_principal(stale.stem) is not None:
+            stale.unlink()
     if owner is not None:
-        for path in [out, *(password_file(out, p) for p in PRINCIPALS), out / DICTIONARY]:
+        for path in [out, *(password_file(out, p) for p in passwords), out / DICTIONARY]:
             os.chown(path, owner, -1)
     return out
+
+
+def dictionary_users(folder: str | Path) -> list[str]:
+    """The users of the router's dictionary in ``folder`` (checked private)."""
+    dictionary = Path(folder) / DICTIONARY
+    _check_private(dictionary)
+    return [line.split(":", 1)[0] for line in dictionary.read_text().splitlines() if ":" in line]
 
 
 def _write_private(path: Path, text: str) -> None:
@@ -85,8 +129,9 @@ def _write_private(path: Path, text: str) -> None:
 
 def read_password(folder: str | Path, principal: str) -> str:
     """The password of ``principal`` in ``folder``; :class:`CredentialsError` if missing or not private."""
-    if principal not in PRINCIPALS:
-        raise CredentialsError(f"no principal {principal!r}: expected one of {list(PRINCIPALS)}")
+    if principal not in PRINCIPALS and actor_of_principal(principal) is None:
+        raise CredentialsError(f"no principal {principal!r}: expected one of {list(PRINCIPALS)}, "
+                               "or actor.<id>, hardware_actor.<id>")
     path = password_file(folder, principal)
     _check_private(path)
     password = path.read_text().strip()
@@ -112,14 +157,13 @@ def client_overrides(folder: str | Path, principal: str) -> dict[str, Any]:
 
 def router_overrides(folder: str | Path, run_id: str) -> dict[str, Any]:
     """Zenoh config overrides of a router that admits only the principals of ``folder`` and applies
-    :func:`access_control` for run ``run_id``."""
-    dictionary = Path(folder) / DICTIONARY
-    _check_private(dictionary)
-    return {"transport/auth/usrpwd/dictionary_file": str(dictionary.resolve()),
-            "access_control": access_control(run_id)}
+    :func:`access_control` for run ``run_id`` (with the per-actor principals its dictionary lists)."""
+    actors = [p for p in dictionary_users(folder) if actor_of_principal(p) is not None]
+    return {"transport/auth/usrpwd/dictionary_file": str((Path(folder) / DICTIONARY).resolve()),
+            "access_control": access_control(run_id, actors)}
 
 
-def permissions(run_id: str) -> dict[str, dict[str, list[str]]]:
+def permissions(run_id: str, actors: Iterable[str] = ()) -> dict[str, dict[str, list[str]]]:
     """principal -> what it may do -> key expressions. The verbs:
 
     ``publish``  put on these keys;
@@ -128,6 +172,8 @@ def permissions(run_id: str) -> dict[str, dict[str, list[str]]]:
     ``serve``    declare queryables on these keys and reply on them (queries reach it from ``serve_any``);
     ``token``    declare liveliness tokens on these keys;
     ``watch``    subscribe to (and query) liveliness tokens under these expressions.
+
+    ``actors``: per-actor principals (:func:`own_principal`) to include.
     """
     k = RunKeys(run_id)
     status_any = k.status_sub()
@@ -143,15 +189,8 @@ def permissions(run_id: str) -> dict[str, dict[str, list[str]]]:
             "token": [k.alive_sub("coordinator")],
             "watch": [k.alive_sub()],
         },
-        "actor": {
-            "publish": [f"{k.prefix}/transitions/*/*", k.episodes_sub()],
-            # the learners' status: what their checkpoints hold (services/actor/retain.py)
-            "receive": [k.phase, k.weights_sub(), *(k.status_sub(name) for name in learners)],
-            "query": [k.phase, k.weights_sub(), k.tickets_sub(), k.status_sub("actor")],
-            "serve": [k.status_sub("actor")],
-            "token": [k.alive_sub("actor")],
-            "watch": [],
-        },
+        "actor": _actor(k, None, hardware=False),
+        "hardware_actor": _actor(k, None, hardware=True),
         "observer": {
             "publish": [],
             "receive": [k.phase, status_any],
@@ -161,13 +200,11 @@ def permissions(run_id: str) -> dict[str, dict[str, list[str]]]:
             "watch": [],
         },
     }
+    for principal in actors:
+        if (found := actor_of_principal(principal)) is None:
+            raise CredentialsError(f"{principal!r} is not a per-actor principal (actor.<id>, hardware_actor.<id>)")
+        out[principal] = _actor(k, found[1], hardware=found[0] == "hardware_actor")
     robot_state = [k.robot_sub("state"), k.robot_sub("driver_status")]
-    out["hardware_actor"] = {
-        **{verb: list(keys) for verb, keys in out["actor"].items()},
-        "publish": [*out["actor"]["publish"], k.robot_sub("command"), k.robot_sub("reset")],
-        "receive": [*out["actor"]["receive"], *robot_state],
-        "token": [k.alive_sub("actor"), k.alive_sub("hardware")],
-    }
     out["robot"] = {
         "publish": list(robot_state),
         "receive": [k.robot_sub("command"), k.robot_sub("reset"), k.robot_sub("confirm"), k.estop_engage,
@@ -200,9 +237,32 @@ def permissions(run_id: str) -> dict[str, dict[str, list[str]]]:
     return out
 
 
-def access_control(run_id: str) -> dict[str, Any]:
+def _actor(k: RunKeys, actor_id: str | None, hardware: bool) -> dict[str, list[str]]:
+    """What an actor may do: under its own id ``actor_id``, or under any (None: the shared principal).
+    A hardware actor also commands and resets the robots, and reads their state."""
+    def own(one: Callable[..., str], every: Callable[..., str], *args: str) -> str:
+        """``one(*args, actor_id)``, the key of this actor; ``every(*args)`` for the shared principal."""
+        return every(*args) if actor_id is None else one(*args, actor_id)
+
+    may = {
+        "publish": [*(own(k.transitions, k.transitions_sub, r) for r in ROLES), own(k.episodes, k.episodes_sub)],
+        # the learners' status: what their checkpoints hold (services/actor/retain.py)
+        "receive": [k.phase, k.weights_sub(), *(k.status_sub(learner_service(r)) for r in ROLES)],
+        "query": [k.phase, k.weights_sub(), own(k.tickets, k.tickets_sub), own(k.status, k.status_sub, "actor")],
+        "serve": [own(k.status, k.status_sub, "actor")],
+        "token": [own(k.alive, k.alive_sub, "actor")],
+        "watch": [],
+    }
+    if hardware:
+        may["publish"] += [k.robot_sub("command"), k.robot_sub("reset")]
+        may["receive"] += [k.robot_sub("state"), k.robot_sub("driver_status")]
+        may["token"] += [own(k.alive, k.alive_sub, "hardware")]
+    return may
+
+
+def access_control(run_id: str, actors: Iterable[str] = ()) -> dict[str, Any]:
     """The router's ``access_control`` section: deny by default, allow each principal its
-    :func:`permissions`."""
+    :func:`permissions` (``actors``: the per-actor principals to include)."""
     status_any = RunKeys(run_id).status_sub()
     rules: list[dict[str, Any]] = []
     subjects: list[dict[str, Any]] = []
@@ -214,7 +274,7 @@ def access_control(run_id: str) -> dict[str, Any]:
                       "key_exprs": keys})
         return rule_id
 
-    for principal, may in permissions(run_id).items():
+    for principal, may in permissions(run_id, actors).items():
         ids = []
         if may["publish"]:
             ids.append(allow(principal, "publish", "ingress", ["put"], may["publish"]))
@@ -244,20 +304,3 @@ def access_control(run_id: str) -> dict[str, Any]:
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 
-
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    p = argparse.ArgumentParser(prog="arl credentials", description=(
-        "Make a folder of fresh Zenoh credentials for a run: one password per role and the router's "
-        "dictionary (files 0600). Give it to every process with --set service.credentials=DIR."))
-    p.add_argument("folder")
-    p.add_argument("--owner", type=int, default=None, help="uid to give the files to (needs root), e.g. 10001")
-    args = p.parse_args(argv)
-    out = make_credentials(args.folder, args.owner)
-    print(f"credentials for {', '.join(PRINCIPALS)} in {out}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

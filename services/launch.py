@@ -144,9 +144,13 @@ def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: st
     port = svc.router_port or _free_port()
     ep = endpoint("127.0.0.1", port)
     svc.router_port, svc.zenoh.connect = port, [ep]
+    actor_ids = [f"actor-{i}" for i in range(svc.actors)]
+    hardware_ids = [f"hw-actor-{i}" for i in range(svc.robot.hardware_actors)]
     if not svc.insecure and svc.credentials is None:
-        # Fresh credentials for every start of the run (files 0600): each service is its role at the router.
-        svc.credentials = str(make_credentials(run_dir / "credentials").resolve())
+        # Fresh credentials for every start of the run (files 0600): each service is its role at the router,
+        # each actor its own principal (it may publish only under its own id).
+        svc.credentials = str(make_credentials(run_dir / "credentials", actors=actor_ids,
+                                               hardware_actors=hardware_ids).resolve())
     resolved = run_dir / "config.yaml"
     resolved.write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
     say = (lambda text: None) if quiet else (lambda text: print(text, flush=True))
@@ -174,14 +178,14 @@ def run(config: str | Path, overrides: list[str] | tuple[str, ...] = (), out: st
             name = learner_service(role)
             children.append(_start(name, f"services.{name}", [*common_args, "--id", name], logs))
         children.append(_start("coordinator", "services.coordinator", [*common_args, "--id", "coordinator"], logs))
-        for i in range(svc.actors):
-            children.append(_start(f"actor-{i}", "services.actor", [*common_args, "--id", f"actor-{i}"], logs))
+        for actor_id in actor_ids:
+            children.append(_start(actor_id, "services.actor", [*common_args, "--id", actor_id], logs))
         robot = svc.robot  # docs/robot.md: the simulated robot, and a hardware actor stepping it
         if robot.hardware_actors and robot.simulate:
             children.append(_start("robot", "services.robot_sim", [*common_args, "--id", robot.robot_id], logs))
-        for i in range(robot.hardware_actors):
-            children.append(_start(f"hw-actor-{i}", "services.actor",
-                                   [*common_args, "--id", f"hw-actor-{i}", "--robot", robot.robot_id], logs))
+        for actor_id in hardware_ids:
+            children.append(_start(actor_id, "services.actor",
+                                   [*common_args, "--id", actor_id, "--robot", robot.robot_id], logs))
         say(f"arl run: {len(children)} services on {ep}, run id {svc.run_id!r}, files in {run_dir}")
         progress = RunProgress(cfg.arl.iterations * (cfg.arl.adversary_episodes + cfg.arl.protagonist_episodes),
                                quiet=quiet)

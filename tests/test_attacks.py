@@ -143,6 +143,33 @@ def test_an_actors_leaked_credentials_cannot_take_a_secure_run_over(tmp_path: Pa
 
 
 @pytest.mark.slow
+def test_an_actors_own_leaked_credentials_cannot_feed_a_learner_as_another_actor(tmp_path: Path) -> None:
+    """``arl run`` gives each actor a principal of its own: with actor-0's (leaked), transitions and
+    episode reports under actor-1's keys are denied at the router, so none reaches a replay buffer (with
+    the shared ``actor`` principal, the same batches at seqs actor-1 had not used would be ingested:
+    ``test_batches_forged_at_a_real_actors_next_seqs_do_not_stall_the_run``)."""
+    launcher = _launch(tmp_path, "arl.iterations=30")
+    _wait_counting(tmp_path, launcher)
+    cfg = _cfg(tmp_path)
+    keys = RunKeys(cfg["service"]["run_id"])
+    svc = ServiceConfig(run_id=keys.run_id, credentials=cfg["service"]["credentials"])
+    with open_session(svc.zenoh_client([f"tcp/127.0.0.1:{cfg['service']['router_port']}"], "actor.actor-0")) as thief:
+        state = json.loads((tmp_path / "coordinator_state.json").read_text())
+        it, ph = state["clock"]["iteration"], state["clock"]["phase"]
+        time.sleep(0.5)
+        for seq in range(50):
+            for role in ("protagonist", "adversary"):
+                thief.put(keys.transitions(role, "actor-1"), _batch(keys, "actor-1", seq, role=role),
+                          congestion_control=BLOCK)
+            thief.put(keys.episodes("actor-1"), _report(keys, "actor-1", seq, it, ph), congestion_control=BLOCK)
+        time.sleep(1.0)
+    proc = _finish(tmp_path, launcher)
+    check_complete_run(tmp_path, proc)
+    ingested = sum(learner_counters(tmp_path, role)["ingested"] for role in ("protagonist", "adversary"))
+    assert ingested == transitions_sent(tmp_path)  # only what the real actors sent: 800 forged, none taken
+
+
+@pytest.mark.slow
 def test_the_services_reject_what_the_router_would_have_refused(tmp_path: Path) -> None:
     launcher = _launch(tmp_path, "service.insecure=true")
     _wait_counting(tmp_path, launcher)

@@ -230,6 +230,8 @@ def test_a_mixed_run_of_a_sim_and_a_hardware_actor_counts_exactly_with_provenanc
     assert summary["counts"] == {"0/adversary": 2, "0/protagonist": 4, "1/adversary": 2, "1/protagonist": 4}
     prov = summary["provenance"]
     assert prov["sim"] + prov["hardware"] == 12 and prov["hardware"] >= 1
+    # each actor is a principal of its own (docs/reliability.md)
+    assert "authenticates as hardware_actor.hw-actor-0" in (out / "logs" / "hw-actor-0.log").read_text()
     episodes = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()
                 if json.loads(line)["kind"] == "episode"]
     counted = [e for e in episodes if e["counted"]]

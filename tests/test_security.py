@@ -23,7 +23,7 @@ import pytest
 import yaml
 import zenoh
 
-from common.credentials import PRINCIPALS, make_credentials
+from common.credentials import PRINCIPALS, actor_principal, make_credentials
 from common.service_config import ServiceConfig
 from common.zenoh_session import ZenohSetupError, loopback_client_config, open_session
 from tests.conftest import free_port
@@ -33,6 +33,10 @@ SMOKE = ROOT / "configs" / "smoke.yaml"
 RUN = "sec"
 P = f"arl/{RUN}"
 BLOCK = zenoh.CongestionControl.BLOCK
+# the per-actor principals of the fixture: actor a0's own, hardware actor h0's own (a1 has none)
+OWN, HW_OWN = "actor.a0", "hardware_actor.h0"
+EVERYONE = (*PRINCIPALS, OWN, HW_OWN)
+ANY_ACTOR = {"actor", "hardware_actor"}  # the shared principals publish under any actor id
 
 # key -> who may publish on it
 PUBLISH = {
@@ -40,32 +44,38 @@ PUBLISH = {
     f"{P}/weights/protagonist": {"learner_protagonist"},
     f"{P}/weights/adversary": {"learner_adversary"},
     f"{P}/value/protagonist": {"learner_protagonist"},
-    f"{P}/transitions/protagonist/a0": {"actor", "hardware_actor"},
-    f"{P}/transitions/adversary/a0": {"actor", "hardware_actor"},
-    f"{P}/episodes/a0": {"actor", "hardware_actor"},
+    f"{P}/transitions/protagonist/a0": {*ANY_ACTOR, OWN},
+    f"{P}/transitions/adversary/a0": {*ANY_ACTOR, OWN},
+    f"{P}/episodes/a0": {*ANY_ACTOR, OWN},
+    # an actor's own principal publishes under its id only
+    f"{P}/transitions/protagonist/a1": ANY_ACTOR,
+    f"{P}/transitions/adversary/a1": ANY_ACTOR,
+    f"{P}/episodes/a1": ANY_ACTOR,
+    f"{P}/transitions/protagonist/h0": {*ANY_ACTOR, HW_OWN},
+    f"{P}/episodes/h0": {*ANY_ACTOR, HW_OWN},
     f"{P}/status/learner_protagonist/x": {"learner_protagonist"},
     # robots (docs/robot.md): only a hardware actor commands, only the driver reports, only the operator
     # confirms and releases the e-stop; anyone engages it
-    f"{P}/robot/r0/command": {"hardware_actor"},
-    f"{P}/robot/r0/reset": {"hardware_actor"},
+    f"{P}/robot/r0/command": {"hardware_actor", HW_OWN},
+    f"{P}/robot/r0/reset": {"hardware_actor", HW_OWN},
     f"{P}/robot/r0/state": {"robot"},
     f"{P}/robot/r0/confirm": {"operator"},
-    f"{P}/estop/engage": set(PRINCIPALS),
+    f"{P}/estop/engage": set(EVERYONE),
     f"{P}/estop/release": {"operator"},
 }
 # subscriber key expression -> who may subscribe there (and be sent what matches)
 RECEIVE = {
-    f"{P}/phase": {"actor", "hardware_actor", "learner_protagonist", "learner_adversary", "observer"},
-    f"{P}/weights/*": {"coordinator", "actor", "hardware_actor"},
+    f"{P}/phase": {*ANY_ACTOR, OWN, HW_OWN, "learner_protagonist", "learner_adversary", "observer"},
+    f"{P}/weights/*": {"coordinator", *ANY_ACTOR, OWN, HW_OWN},
     f"{P}/value/protagonist": {"coordinator", "learner_adversary"},
     f"{P}/transitions/protagonist/*": {"learner_protagonist"},
     f"{P}/transitions/adversary/*": {"learner_adversary"},
     f"{P}/episodes/*": {"coordinator"},
     # actors read what the learners' checkpoints hold (their retain buffers, services/actor/retain.py)
-    f"{P}/status/learner_protagonist/*": {"coordinator", "observer", "operator", "actor", "hardware_actor"},
+    f"{P}/status/learner_protagonist/*": {"coordinator", "observer", "operator", *ANY_ACTOR, OWN, HW_OWN},
     f"{P}/status/coordinator/*": {"coordinator", "observer", "operator"},
     f"{P}/robot/r0/command": {"robot"},
-    f"{P}/robot/*/state": {"hardware_actor", "operator"},
+    f"{P}/robot/*/state": {"hardware_actor", HW_OWN, "operator"},
     f"{P}/robot/r0/confirm": {"robot"},
     f"{P}/estop/engage": {"robot"},
     f"{P}/estop/release": {"robot"},
@@ -116,7 +126,7 @@ class Router:
 
 @pytest.fixture
 def secured(tmp_path: Path) -> Iterator[tuple[Router, Path]]:
-    creds = make_credentials(tmp_path / "credentials")
+    creds = make_credentials(tmp_path / "credentials", actors=["a0"], hardware_actors=["h0"])
     router = Router(tmp_path, credentials=str(creds))
     try:
         router.wait_listening()
@@ -137,6 +147,12 @@ def test_credentials_are_private_files_one_per_principal(tmp_path: Path) -> None
     assert names == sorted([*(f"{p}.password" for p in PRINCIPALS), "passwords"])
     for f in creds.iterdir():
         assert stat.S_IMODE(f.stat().st_mode) == 0o600, f
+    own = make_credentials(tmp_path / "own", actors=["actor-0"], hardware_actors=["hw-actor-0"])
+    assert sorted(p.name for p in own.iterdir()) == sorted(
+        [*names, "actor.actor-0.password", "hardware_actor.hw-actor-0.password"])
+    assert all(stat.S_IMODE(f.stat().st_mode) == 0o600 for f in own.iterdir())
+    make_credentials(own)  # made again without them: no stale file of its own is left for an actor to pick
+    assert sorted(p.name for p in own.iterdir()) == names
     first = (creds / "actor.password").read_text()
     make_credentials(tmp_path / "c")
     assert (creds / "actor.password").read_text() != first  # fresh each time
@@ -168,10 +184,10 @@ def test_each_role_publishes_and_receives_only_what_the_matrix_allows(secured: t
     sessions: list[zenoh.Session] = []
     got: set[tuple[str, str, str, str]] = set()  # (receiver, expression, key, sender)
     try:
-        senders = {p: _client(router.port, creds, p) for p in PRINCIPALS}
+        senders = {p: _client(router.port, creds, p) for p in EVERYONE}
         sessions += senders.values()
         for expr in RECEIVE:
-            for p in PRINCIPALS:
+            for p in EVERYONE:
                 s = _client(router.port, creds, p)  # one session per subscription: no local cross-talk
                 sessions.append(s)
 
@@ -198,6 +214,8 @@ def test_queries_and_liveliness_follow_the_matrix(secured: tuple[Router, Path]) 
     asker = _client(router.port, creds, "actor")
     observer = _client(router.port, creds, "observer")
     learner = _client(router.port, creds, "learner_protagonist")
+    own = _client(router.port, creds, OWN)  # actor a0's own principal
+    hw_own = _client(router.port, creds, HW_OWN)
     seen: list[str] = []
     tokens = []
     try:
@@ -211,11 +229,16 @@ def test_queries_and_liveliness_follow_the_matrix(secured: tuple[Router, Path]) 
         # A leaked actor credential tries to answer for the coordinator, and to look like it.
         actor.declare_queryable(f"{P}/weights/protagonist", lambda q: q.reply(f"{P}/weights/protagonist", b"fake"))
         actor.declare_queryable(f"{P}/phase", lambda q: q.reply(f"{P}/phase", b"fake-phase"))
-        actor.declare_queryable(f"{P}/status/actor/a0", lambda q: q.reply(f"{P}/status/actor/a0", b"status"))
+        actor.declare_queryable(f"{P}/status/actor/s0", lambda q: q.reply(f"{P}/status/actor/s0", b"status"))
+        own.declare_queryable(f"{P}/status/actor/a0", lambda q: q.reply(f"{P}/status/actor/a0", b"own-status"))
+        own.declare_queryable(f"{P}/status/actor/a1", lambda q: q.reply(f"{P}/status/actor/a1", b"posing-as-a1"))
         coordinator.liveliness().declare_subscriber(f"{P}/alive/**", lambda s: seen.append(str(s.key_expr)),
                                                     history=True)
-        tokens.append(actor.liveliness().declare_token(f"{P}/alive/actor/a0"))
+        tokens.append(actor.liveliness().declare_token(f"{P}/alive/actor/s0"))
         tokens.append(actor.liveliness().declare_token(f"{P}/alive/coordinator/fake"))
+        tokens += [own.liveliness().declare_token(f"{P}/alive/actor/{a}") for a in ("a0", "a1")]
+        tokens += [hw_own.liveliness().declare_token(f"{P}/alive/{kind}/{a}")
+                   for kind in ("actor", "hardware") for a in ("h0", "h1")]
         time.sleep(1.5)
 
         def answers(session: zenoh.Session, key: str) -> list[bytes]:
@@ -225,19 +248,67 @@ def test_queries_and_liveliness_follow_the_matrix(secured: tuple[Router, Path]) 
         assert answers(asker, f"{P}/phase") == [b"real-phase"]
         assert answers(asker, f"{P}/tickets/a0") == [b"ids"]  # the coordinator's, never another actor's
         assert answers(observer, f"{P}/tickets/a0") == []
-        assert answers(observer, f"{P}/status/**") == [b"status"]  # the wildcard `arl status` uses
+        assert answers(observer, f"{P}/status/**") == [b"own-status", b"status"]  # the wildcard `arl status` uses
         assert answers(observer, f"{P}/weights/protagonist") == []  # an observer reads status and phase only
         assert answers(asker, f"{P}/status/**") == []  # an actor asks only its own kind
         # a restarted learner asks which version of its own role the run holds, and no other's
         assert answers(learner, f"{P}/weights/protagonist") == [b"real"]
         assert answers(learner, f"{P}/weights/adversary") == []
         assert answers(asker, f"{P}/weights/adversary") == [b"real-adversary"]  # (it is served)
-        assert seen == [f"{P}/alive/actor/a0"]
+        # an actor's own principal asks for its own tickets only, and answers its own status queries
+        assert answers(own, f"{P}/tickets/a0") == [b"ids"]
+        assert answers(own, f"{P}/tickets/a1") == []
+        assert answers(hw_own, f"{P}/tickets/h0") == [b"ids"]
+        assert answers(actor, f"{P}/status/actor/a1") == []  # the healthcheck's query, as the shared actor
+        assert answers(actor, f"{P}/status/actor/a0") == [b"own-status"]
+        assert sorted(seen) == [f"{P}/alive/{key}" for key in ("actor/a0", "actor/h0", "actor/s0", "hardware/h0")]
     finally:
         for t in tokens:
             t.undeclare()
-        for s in (coordinator, actor, asker, observer, learner):
+        for s in (coordinator, actor, asker, observer, learner, own, hw_own):
             s.close()
+
+
+def test_an_actors_own_credentials_publish_only_under_its_own_id(tmp_path: Path) -> None:
+    """What ``arl run`` gives its actors: with actor-0's own principal, transitions and episode reports
+    under actor-1's keys are denied at the router (the learners' and the coordinator's subscribers get
+    nothing of them), its own go through; the shared ``actor`` principal (compose's replicas) still
+    publishes under any id."""
+    creds = make_credentials(tmp_path / "credentials", actors=["actor-0", "actor-1"])
+    assert actor_principal(creds, "actor-0") == "actor.actor-0"
+    assert actor_principal(creds, "actor-7") == "actor"  # no file of its own: the shared one
+    assert actor_principal(creds, "actor-0", hardware=True) == "hardware_actor"
+    router = Router(tmp_path, credentials=str(creds))
+    got: list[tuple[str, str]] = []  # (key, sender)
+    sessions: list[zenoh.Session] = []
+    try:
+        router.wait_listening()
+        for receiver, expr in (("learner_protagonist", f"{P}/transitions/protagonist/*"),
+                               ("learner_adversary", f"{P}/transitions/adversary/*"),
+                               ("coordinator", f"{P}/episodes/*")):
+            s = _client(router.port, creds, receiver)
+            sessions.append(s)
+            s.declare_subscriber(expr, lambda sample: got.append((str(sample.key_expr),
+                                                                  sample.payload.to_bytes().decode())))
+        senders = {p: _client(router.port, creds, p) for p in ("actor.actor-0", "actor")}
+        sessions += senders.values()
+        keys = [f"{P}/{kind}/{a}" for a in ("actor-0", "actor-1")
+                for kind in ("transitions/protagonist", "transitions/adversary", "episodes")]
+        # declared publishers, as the actor declares them
+        publishers = {(p, key): s.declare_publisher(key, congestion_control=BLOCK)
+                      for p, s in senders.items() for key in keys}
+        time.sleep(1.5)
+        for (p, _key), pub in publishers.items():
+            for _ in range(3):
+                pub.put(p.encode())
+        time.sleep(1.5)
+    finally:
+        for s in sessions:
+            s.close()
+        router.stop()
+    own = [f"{P}/{kind}/actor-0" for kind in ("transitions/protagonist", "transitions/adversary", "episodes")]
+    assert sorted(got) == sorted([(key, "actor.actor-0") for key in own for _ in range(3)]
+                                 + [(key, "actor") for key in keys for _ in range(3)]), got
 
 
 def test_the_router_refuses_a_secure_config_without_credentials_and_says_when_it_is_open(tmp_path: Path) -> None:

@@ -156,6 +156,8 @@ def test_smoke_run_with_two_actors_completes_with_exact_counts(tmp_path: Path) -
     assert ingested == transitions_sent(tmp_path)  # every transition sent reached its learner
     joined = {m["process_id"] for m in metrics(tmp_path) if m["kind"] == "membership" and m["event"] == "join"}
     assert {"actor-0", "actor-1", "learner_protagonist", "learner_adversary"} <= joined
+    for actor_id in ("actor-0", "actor-1"):  # each actor is its own principal (docs/reliability.md)
+        assert f"authenticates as actor.{actor_id}" in (tmp_path / "logs" / f"{actor_id}.log").read_text()
     assert "done." in proc.stdout
     print(f"smoke run: {time.monotonic() - t0:.1f} s")
     check_tensorboard(tmp_path)

@@ -37,6 +37,7 @@ import numpy as np
 import zenoh
 
 from common.arl.episode import ADVERSARY, PROTAGONIST
+from common.credentials import actor_principal
 from common.envs.factory import make_env
 from common.keys import RunKeys
 from common.messages import (
@@ -194,7 +195,9 @@ def run(args: ServiceArgs) -> int:
         say(insecure)
     gate = PhaseGate(shared.drops)
     nets = network_shapes(cfg, obs_dim, act_dim)
-    principal = SERVICE if robot_id is None else "hardware_actor"
+    principal = actor_principal(svc.credentials, actor_id, hardware=robot_id is not None)  # its own, or shared
+    if not svc.insecure:
+        say(f"authenticates as {principal}")
     # workers in processes of their own read the weights from shared memory, sized for the run's policies
     board = None if n_workers == 1 else WeightBoard(
         65536 + max(4 * sum(int(np.prod(s)) for s in nets[(r, "policy")].values()) for r in (PROTAGONIST, ADVERSARY)))
