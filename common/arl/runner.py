@@ -1,52 +1,47 @@
-"""The single-process reference runner of Algorithm 1.
+"""``arl train``: Algorithm 1 in one process, as the serial wiring of the service's own cores.
 
-Small on purpose: the product is the distributed service; this runner is what its tests and benchmarks
-are measured against, and what ``arl train`` runs. Everything it does goes through the same pieces the
-services use: the episode stepper :class:`common.arl.episode.Episode` (stepped here as an actor's worker
-steps it), :class:`common.arl.schedule.PhaseClock`, the SAC
-agent and replay buffer of :mod:`common.sac`.
+The coordinator's, the learners' and the actor's cores (:class:`services.coordinator.state.CoordinatorState`,
+:class:`services.learner_core.LearnerCore`, :class:`services.actor.worker.Worker`) run in one thread, wired
+by the in-memory bus of :mod:`services.serial` in place of Zenoh: the same phase clock, tickets, credits,
+owed-update rule, evaluation rounds and episode worker as ``arl run``, not a second implementation.
+This module is what ``arl train`` adds: the run directory's files (``metrics.jsonl``, ``evaluations.json``,
+``results.json``, the figures and the protagonist's checkpoint set), written from the episode reports
+and evaluation rounds the wiring hands it.
 
 Updates follow Algorithm 1: the role whose phase it is does ``updates_per_step`` gradient steps after
-each of its own env steps (once its buffer holds ``learning_starts`` transitions); the other role only
-collects. The adversary's rewards are relabelled with the protagonist's current ``V_P`` each time a
-batch is sampled.
+each of its own env steps (once its buffer holds ``learning_starts`` transitions, by the rule of
+:class:`common.arl.learner.RoleLearner`); the other role only collects. The actor acts with each
+learner's current weights. The adversary's rewards are relabelled with the protagonist's ``V_P`` each
+time a batch is sampled.
 """
 
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import yaml
 
-from common.arl.episode import (
-    ADVERSARY,
-    PROTAGONIST,
-    Episode,
-    EpisodeResult,
-    Policy,
-    action_mapper,
-    explore,
-    random_policy,
-)
-from common.arl.evaluate import evaluate, write_figures
+from common.arl.evaluate import write_figures
 from common.arl.instruments import cell_graph, evaluation_instruments, rounded, starts_as_states
-from common.arl.learner import RoleLearner, role_seed
-from common.arl.relabel import relabel_adversary
 from common.arl.run_config import EvalConfig, RunConfig, load_run_config
-
-__all__ = ["EvalConfig", "RunConfig", "TrainResult", "load_run_config", "train", "train_from_file"]
-from common.arl.schedule import PhaseClock
 from common.checkpoint_set import write_set
 from common.config import ConfigError, to_dict
 from common.envs.factory import make_env
-from common.envs.starts import horizon
-from common.roles import adversary_acts, learners_for
+from common.envs.starts import eval_starts, horizon
+from common.messages import EpisodeReport, Weights
+from common.roles import ADVERSARY, PROTAGONIST
 from common.sac.agent import SACAgent, set_torch_threads
+
+__all__ = ["EvalConfig", "RunConfig", "TrainResult", "load_run_config", "train", "train_from_file"]
+
+EVAL_KEYS = ("kind", "starts", "success_rate", "mean_return", "per_start")
+"""What an entry of ``evaluations.json`` takes from the coordinator's round (beside iteration, episode,
+time and instruments)."""
 
 
 def train_from_file(config: str | Path, out: str | Path | None = None, seed: int | None = None,
@@ -88,129 +83,90 @@ def train(cfg: RunConfig, run_dir: Path, quiet: bool = False) -> TrainResult:
 
 
 def _train(cfg: RunConfig, run_dir: Path, env: Any, eval_env: Any, quiet: bool) -> TrainResult:
+    from common.service_config import ServiceRunConfig
+    from services.serial import SerialRun
+
     arl = cfg.arl
     if arl.adversary_horizon > horizon(env):
         raise ConfigError([f"arl.adversary_horizon: {arl.adversary_horizon} exceeds the env's horizon "
                            f"{horizon(env)}"])
+    if not isinstance(cfg, ServiceRunConfig):  # the service's settings at their defaults
+        cfg = ServiceRunConfig(**{f.name: getattr(cfg, f.name) for f in fields(cfg)})
     obs_dim = int(np.prod(env.observation_space.shape))
     act_dim = int(np.prod(env.action_space.shape))
-    rng = np.random.default_rng(cfg.seed)
-    protagonist = RoleLearner(obs_dim, act_dim, cfg.protagonist, seed=role_seed(cfg.seed, PROTAGONIST))
-    learners = {PROTAGONIST: protagonist}
-    if ADVERSARY in learners_for(cfg):
-        learners[ADVERSARY] = RoleLearner(obs_dim, act_dim, cfg.adversary, seed=role_seed(cfg.seed, ADVERSARY),
-                                          relabel=lambda batch: relabel_adversary(batch, protagonist.agent.vf))
-    clock = PhaseClock(arl.adversary_episodes, arl.protagonist_episodes, arl.iterations)
-    to_env = action_mapper(env.action_space)
-
-    def protagonist_act(obs: np.ndarray) -> np.ndarray:
-        return protagonist.agent.act(obs, deterministic=False)
-
-    adversary: Policy | None = None
-    if ADVERSARY in learners:
-        adversary_agent = learners[ADVERSARY].agent
-
-        def adversary_act(obs: np.ndarray) -> np.ndarray:
-            return adversary_agent.act(obs, deterministic=False)
-        adversary = explore(adversary_act, act_dim, arl.adversary_epsilon, rng)
-    elif adversary_acts(cfg):  # it acts and learns nothing: the random adversary (the RA baseline)
-        adversary = random_policy(act_dim, rng)
-
-    def value(obs: np.ndarray) -> float:
-        return float(protagonist.agent.value(obs[None])[0])
-
-    def adversary_updates() -> int:
-        return learners[ADVERSARY].updates if ADVERSARY in learners else 0
-
     graph = cell_graph(env)
-    handovers: list[Any] = []  # hand-over states since the last evaluation
+    states = starts_as_states(list(eval_starts(env)), obs_dim)
 
-    def instruments(ev: dict[str, Any]) -> dict[str, Any]:
-        """V_P (and V_A, alphas, entropies) at the evaluation starts; on a cell graph the adversary's
-        optimum and where it handed over (:func:`common.arl.instruments.evaluation_instruments`)."""
-        starts = starts_as_states([p["start"] for p in ev["per_start"]], obs_dim)
-        out = evaluation_instruments(graph, protagonist.agent.value, starts, handovers, arl.adversary_horizon,
-                                     cfg.adversary.gamma)
+    def instruments(held: tuple[int, Weights] | None, handovers: list[tuple[float, ...]]) -> dict[str, Any]:
+        """V_P (and V_A, alphas, entropies) at the evaluation starts, from the live agents; on a cell graph
+        the adversary's optimum and where it handed over (:func:`common.arl.instruments.evaluation_instruments`)."""
+        learners = {role: core.learner for role, core in run.learners.items()}
+        out = evaluation_instruments(graph, learners[PROTAGONIST].agent.value, states, handovers,
+                                     arl.adversary_horizon, cfg.adversary.gamma)
         for role, learner in learners.items():
             out[f"{role}/alpha"] = float(learner.agent.log_alpha.detach().exp())
             if "entropy" in learner.last_losses:
                 out[f"{role}/entropy"] = learner.last_losses["entropy"]
-        if ADVERSARY in learners and starts is not None:
-            out["value_adversary"] = rounded(learners[ADVERSARY].agent.value(starts))
-        handovers.clear()
+        if ADVERSARY in learners and states is not None:
+            out["value_adversary"] = rounded(learners[ADVERSARY].agent.value(states))
         return out
 
-    metrics_path = run_dir / "metrics.jsonl"
     evaluations: list[dict[str, Any]] = []
     started = time.perf_counter()
-    episode = 0
-    env_steps = 0
-    with metrics_path.open("w") as metrics:
-        while not clock.done:
-            iteration, phase = clock.iteration, clock.phase
-            acting_adversary = adversary
-            if adversary is not None and arl.random_adversary_episode(phase, rng):
-                acting_adversary = explore(adversary, act_dim, 1.0, rng)  # uniform decisions this episode
-            h_a = arl.draw_adversary_horizon(rng)
-            if h_a > 0 and acting_adversary is None:
-                raise ValueError("adversary_horizon > 0 needs an adversary policy")
-            ep = Episode(env, h_a, value, seed=int(rng.integers(2**31)),
-                         adversary_repeat=arl.adversary_action_repeat, to_env=to_env)
-            policies = {PROTAGONIST: protagonist_act, ADVERSARY: acting_adversary}
-            while (role := ep.role) is not None:
-                t = ep.step(policies[role](ep.obs))  # type: ignore[misc]
-                learner = learners.get(role)
-                if learner is not None:  # a random adversary learns nothing and keeps no data
-                    learner.add(t.obs, t.action, t.reward, t.next_obs, t.terminated, t.truncated,
-                                learn=role == phase)
-            result: EpisodeResult = ep.result()
-            episode += 1
-            env_steps += result.adversary_steps + result.protagonist_steps
-            record = {"kind": "episode", "episode": episode, "iteration": iteration, "phase": phase,
-                      "adversary_return": result.adversary_return,
-                      "protagonist_return": result.protagonist_return, "success": result.success,
-                      "adversary_steps": result.adversary_steps, "protagonist_steps": result.protagonist_steps,
-                      "ended_by_adversary": result.ended_by_adversary,
-                      "handover": None if result.handover is None else [round(float(x), 4) for x in result.handover],
-                      "time_s": time.perf_counter() - started}
-            for role, learner in learners.items():
-                record[f"updates_{role}"] = learner.updates
-                record.update({f"{role}/{k}": v for k, v in learner.last_losses.items()})
-            metrics.write(json.dumps(record) + "\n")
-            handovers.append(record["handover"])
-            iteration_ended = clock.record(iteration, phase) and (clock.done or clock.iteration != iteration)
-            if not iteration_ended:
-                continue
-            every = cfg.eval.every_iterations
-            if clock.done or (every and clock.iteration % every == 0):
-                ev = evaluate(eval_env, lambda o: protagonist.agent.act(o, deterministic=True))
-                ev.update(iteration=clock.iteration, episode=episode, time_s=time.perf_counter() - started)
-                ev["instruments"] = instruments(ev)
-                evaluations.append(ev)
-                metrics.write(json.dumps({"kind": "eval", **{k: v for k, v in ev.items() if k != "per_start"}})
-                              + "\n")
-                metrics.flush()
-                if not quiet:
-                    print(f"iteration {clock.iteration:4d}/{arl.iterations}  episodes {episode:6d}  "
-                          f"eval success {ev['success_rate']:.2f}  return {ev['mean_return']:+.3f}  "
-                          f"updates P {protagonist.updates} A {adversary_updates()}  "
-                          f"{time.perf_counter() - started:7.1f} s", flush=True)
+    totals = {"episodes": 0, "env_steps": 0}
+    metrics = (run_dir / "metrics.jsonl").open("w")
 
+    def updates(role: str) -> int:
+        return run.learners[role].learner.updates if role in run.learners else 0
+
+    def on_episode(r: EpisodeReport) -> None:
+        totals["episodes"] += 1
+        totals["env_steps"] += r.adversary_steps + r.protagonist_steps
+        record = {"kind": "episode", "episode": totals["episodes"], "iteration": r.iteration, "phase": r.phase,
+                  "adversary_return": r.adversary_return, "protagonist_return": r.protagonist_return,
+                  "success": r.success, "adversary_steps": r.adversary_steps,
+                  "protagonist_steps": r.protagonist_steps,
+                  "ended_by_adversary": r.terminated and r.protagonist_steps == 0,
+                  "handover": [round(x, 4) for x in r.handover] if r.handover else None,
+                  "time_s": time.perf_counter() - started}
+        for role, core in run.learners.items():
+            record[f"updates_{role}"] = core.learner.updates
+            record.update({f"{role}/{k}": v for k, v in core.learner.last_losses.items()})
+        metrics.write(json.dumps(record) + "\n")
+
+    def on_evaluation(round_: dict[str, Any]) -> None:
+        ev = {k: round_[k] for k in EVAL_KEYS}
+        ev.update(iteration=round_["iteration"], episode=round_["episode"], time_s=time.perf_counter() - started,
+                  instruments={k: v for k, v in round_["instruments"].items() if k != "value_version"})
+        evaluations.append(ev)
+        metrics.write(json.dumps({"kind": "eval", **{k: v for k, v in ev.items() if k != "per_start"}}) + "\n")
+        metrics.flush()
+        if not quiet:
+            print(f"iteration {ev['iteration']:4d}/{arl.iterations}  episodes {totals['episodes']:6d}  "
+                  f"eval success {ev['success_rate']:.2f}  return {ev['mean_return']:+.3f}  "
+                  f"updates P {updates(PROTAGONIST)} A {updates(ADVERSARY)}  "
+                  f"{time.perf_counter() - started:7.1f} s", flush=True)
+
+    run = SerialRun(cfg, env, obs_dim, act_dim, on_episode, on_evaluation, instruments)
+    with metrics:
+        run.run()
     wall = time.perf_counter() - started
     final = evaluations[-1]
     (run_dir / "evaluations.json").write_text(json.dumps(evaluations, indent=1))
     figures = write_figures(eval_env, final, run_dir)
+    episodes, env_steps = totals["episodes"], totals["env_steps"]
     summary = {"seed": cfg.seed, "adversary": arl.adversary, "adversary_horizon": arl.adversary_horizon,
-               "episodes": episode, "env_steps": env_steps, "updates_protagonist": protagonist.updates,
-               "updates_adversary": adversary_updates(), "wall_time_s": wall,
+               "episodes": episodes, "env_steps": env_steps, "updates_protagonist": updates(PROTAGONIST),
+               "updates_adversary": updates(ADVERSARY), "wall_time_s": wall,
                "final_success_rate": final["success_rate"], "final_mean_return": final["mean_return"],
                "figures": figures}
     (run_dir / "results.json").write_text(json.dumps(summary, indent=1))
+    protagonist = run.learners[PROTAGONIST].learner.agent
     # A checkpoint set, as arl run's learners write (common/checkpoint_set.py): for later trials
-    write_set(run_dir / "checkpoints" / PROTAGONIST, {"agent.npz": protagonist.agent.save_checkpoint},
-              meta={"role": PROTAGONIST, "updates": protagonist.updates})
+    write_set(run_dir / "checkpoints" / PROTAGONIST, {"agent.npz": protagonist.save_checkpoint},
+              meta={"role": PROTAGONIST, "updates": updates(PROTAGONIST)})
     if not quiet:
-        print(f"done: {episode} episodes, {env_steps} env steps in {wall:.1f} s; final success rate from "
+        print(f"done: {episodes} episodes, {env_steps} env steps in {wall:.1f} s; final success rate from "
               f"{len(final['per_start'])} test starts {final['success_rate']:.2f}; results in {run_dir}")
-    return TrainResult(summary, protagonist.agent, learners[ADVERSARY].agent if ADVERSARY in learners else None)
-
+    return TrainResult(summary, protagonist, run.learners[ADVERSARY].learner.agent if ADVERSARY in run.learners
+                       else None)

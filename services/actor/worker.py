@@ -190,13 +190,21 @@ class Steps:
             return self.tag
 
 
+class Acting(Protocol):
+    """A policy as a worker acts with it: a :class:`NumpyPolicy` built from weights received, or in the
+    serial wiring (services/serial.py) the learner's agent itself."""
+
+    def act(self, obs: np.ndarray, deterministic: bool = False,
+            rng: np.random.Generator | None = None) -> np.ndarray: ...
+
+
 @dataclass
 class PolicySlot:
     """The newest weights received for one role and the one in use."""
 
     pending: Weights | None = None
     version: int = -1
-    policy: NumpyPolicy | None = None
+    policy: Acting | None = None
     swaps: int = 0
 
     def offer(self, w: Weights) -> None:
@@ -330,9 +338,16 @@ class Batcher:
 class Worker:
     """Runs the jobs of one env until there are none (see the module docstring)."""
 
-    def __init__(self, spec: WorkerSpec, env: Any, gate: StepGate, host: Host) -> None:
+    def __init__(self, spec: WorkerSpec, env: Any, gate: StepGate, host: Host, rng: np.random.Generator | None = None,
+                 serial: bool = False) -> None:
+        """``rng``: the worker's generator (exploration, horizons, env seeds), by default one of the run's
+        seed, the actor and the worker. ``serial`` (the serial wiring, services/serial.py): reset the env
+        with a seed drawn from it at every episode, not only the first (episodes independent of what ran
+        between them, evaluation episodes on the same env included), and send each transition of a
+        role's own phase at once, in a batch of its own (its learner pays for it before the next step)."""
         self.spec, self.env, self.gate, self.host = spec, env, gate, host
-        self.rng = np.random.default_rng([spec.seed, spec.actor_seed, spec.index])
+        self.rng = rng if rng is not None else np.random.default_rng([spec.seed, spec.actor_seed, spec.index])
+        self.serial = serial
         self.to_env = action_mapper(env.action_space)
         self.batchers = {role: Batcher(role, spec.obs_dim, spec.act_dim, spec.batch_transitions) for role in ROLES}
         arl = spec.arl
@@ -393,7 +408,7 @@ class Worker:
         try:
             # the env is seeded from the worker's generator once; its own generator goes on from there
             # (seeding every reset makes a new generator: ~40 us an episode)
-            seed = int(rng.integers(2**31)) if not self.seeded else None
+            seed = int(rng.integers(2**31)) if not self.seeded or self.serial else None
             self.seeded = True
             ep = Episode(env, h_a, None, seed=seed, adversary_repeat=arl.adversary_action_repeat, to_env=self.to_env)
             while (role := ep.role) is not None:
@@ -418,7 +433,8 @@ class Worker:
                 if b.tag != tag:
                     self.send(b)  # a batch holds one (iteration, phase)
                     b.tag = tag
-                if b.add(episode_id, version, t.obs, t.action, t.reward, t.next_obs, t.terminated, t.truncated):
+                if (b.add(episode_id, version, t.obs, t.action, t.reward, t.next_obs, t.terminated, t.truncated)
+                        or (self.serial and role == tag[1])):
                     self.send(b)
                 last_version[role] = version
         except HardwareUnavailableError as exc:
