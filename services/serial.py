@@ -150,12 +150,13 @@ class SerialRun:
         core = self.learners.get(role)
         if core is None:
             return
-        slot = self.slots[role]
-        slot.version = core.counters.version
+        slot, version = self.slots[role], core.counters.version
+        if version != slot.version:
+            slot.version = version
+            self.gate.using(0, role, version)
         p = self.phase
         slot.policy = self._evaluated() if role == PROTAGONIST and p is not None and p.phase == EVALUATION \
             else self.live[role]
-        self.gate.using(0, role, slot.version)
 
     def send_batch(self, batch: TransitionBatch) -> None:
         core = self.learners.get(batch.role)
