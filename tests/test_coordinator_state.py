@@ -168,7 +168,7 @@ def test_a_run_of_two_actors_counts_exactly_every_phase() -> None:
     sim.work(("actor-0", "actor-1"))
     assert dict(sim.core.counts) == sim.expected()
     totals = sim.core.totals
-    assert totals["received"] == totals["counted"] == 16 and totals["uncounted"] == 0
+    assert totals.received == totals.counted == 16 and totals.uncounted == 0
     assert len(sim.core.evaluations) == 2  # every_iterations: 1
     assert sim.core.leases_expired == 0
     assert sim.core.exit_code(sim.now) is None  # the learners and actors are still there
@@ -192,7 +192,7 @@ def test_a_liveliness_flap_gives_up_the_tickets_and_keeps_the_credit() -> None:
     sim.tick()
     assert held[0] not in sim.ids("actor-0")  # ... and it is not asked to run them
     sim.episode("actor-0", held[0])  # its report from before the flap: received, not counted
-    assert sim.core.totals["uncounted"] == 1 and sim.core.totals["counted"] == 0
+    assert sim.core.totals.uncounted == 1 and sim.core.totals.counted == 0
     sim.work(("actor-0", "actor-1"))
     assert dict(sim.core.counts) == sim.expected()
 
@@ -232,14 +232,14 @@ def test_a_dead_actors_tickets_go_to_the_others_and_its_unused_credit_is_written
     assert out == {"actor-0": 2, "actor-1": 2}  # actor-0 took up actor-2's
     assert sum(out.values()) + sim.core.clock.episodes_in_phase == 7  # never more out than the phase needs
     sim.work(("actor-0", "actor-1"))
-    assert dict(sim.core.counts) == sim.expected() and sim.core.totals["uncounted"] == 0
+    assert dict(sim.core.counts) == sim.expected() and sim.core.totals.uncounted == 0
 
 
 def test_a_resume_with_tickets_out_runs_exactly_the_rest_of_the_phase() -> None:
     sim = Sim("service.envs_per_actor=2")
     sim.tick()
     sim.episode("actor-0")  # one counted; the other tickets are out when it stops
-    assert sim.core.totals["counted"] == 1 and sum(sim.core.outstanding(a) for a in sim.core.credits) == 3
+    assert sim.core.totals.counted == 1 and sum(sim.core.outstanding(a) for a in sim.core.credits) == 3
     saved = sim.core.snapshot()
     again = Sim("service.envs_per_actor=2")
     again.core.resume(saved, [])
@@ -248,7 +248,7 @@ def test_a_resume_with_tickets_out_runs_exactly_the_rest_of_the_phase() -> None:
     assert sum(again.core.outstanding(a) for a in again.core.credits) == 3  # quota - counted, no more
     again.work(("actor-0", "actor-1"))
     assert dict(again.core.counts) == again.expected()
-    assert again.core.totals["counted"] == 16 and again.core.totals["uncounted"] == 0
+    assert again.core.totals.counted == 16 and again.core.totals.uncounted == 0
 
 
 # --- liveness: a ticket is a lease ------------------------------------------------------------------------
@@ -274,7 +274,7 @@ def test_a_lease_that_runs_out_gives_the_tickets_to_others_with_exact_counts() -
     assert status.counters["leases_expired"] == 1 and status.counters["tickets_expired"] == 2
     assert status.info["suspended"] == ["actor-1"]
     sim.work(("actor-0",))
-    assert dict(sim.core.counts) == sim.expected() and sim.core.totals["uncounted"] == 0
+    assert dict(sim.core.counts) == sim.expected() and sim.core.totals.uncounted == 0
     assert sim.core.issued.get("actor-1", 0) == 0  # suspended: never another ticket
 
 
@@ -283,7 +283,7 @@ def test_a_phantom_member_never_holds_the_phase() -> None:
     lease runs out, and gets none again; the run completes, counts exact, in bounded time."""
     sim = Sim(actors=("actor-0", "phantom"))
     ticks = sim.work(("actor-0",))
-    assert dict(sim.core.counts) == sim.expected() and sim.core.totals["uncounted"] == 0
+    assert dict(sim.core.counts) == sim.expected() and sim.core.totals.uncounted == 0
     assert sim.core.leases_expired == 1 and sim.core.tickets_expired == 1 and "phantom" in sim.core.suspended
     assert sim.core.credits["phantom"] == 0  # nothing held back from the pool
     assert ticks * 0.05 < 5 + 5  # one lease, once: never again, in any phase or evaluation
@@ -420,10 +420,10 @@ def test_a_flood_of_stale_reports_is_worked_off_in_turns_and_writes_no_state_fil
     assert len(persists) == 1 and backlog.qsize() == 499
     assert _work_off(backlog, handle, budget_s=60.0) is False  # a long enough turn works off all of it
     assert len(persists) == 500 and not any(persists)
-    assert sim.core.totals["uncounted"] == 500 and sim.core.totals["counted"] == 0
+    assert sim.core.totals.uncounted == 500 and sim.core.totals.counted == 0
     assert _work_off(queue.Queue(), handle, budget_s=0.0) is False  # nothing queued: nothing done
     handle(_report(sim.cfg.service.run_id, "actor-0", 500, 0, "adversary", 4008))
-    assert persists[-1] is True and sim.core.totals["counted"] == 1  # a count is persisted at once
+    assert persists[-1] is True and sim.core.totals.counted == 1  # a count is persisted at once
 
 
 # --- a lost report, a round cut short: the work is given again (issue #10) ----------------------------------
@@ -453,7 +453,7 @@ def test_a_lone_actor_whose_report_was_lost_gets_its_work_again() -> None:
     assert sim.ids("actor-0") and lost not in sim.ids("actor-0")  # a new ticket id, not the lost one
     assert any("no other actor" in line for line in sim.logs)
     sim.work(("actor-0",))
-    assert dict(sim.core.counts) == sim.expected() and sim.core.totals["uncounted"] == 0
+    assert dict(sim.core.counts) == sim.expected() and sim.core.totals.uncounted == 0
 
 
 def test_evaluation_reports_lost_by_every_actor_are_run_again_under_a_new_round_number() -> None:

@@ -22,6 +22,7 @@ import queue
 import threading
 import time
 from collections import Counter
+from dataclasses import asdict
 from typing import Any
 
 import yaml
@@ -212,7 +213,7 @@ def run(args: ServiceArgs) -> int:
                     time.sleep(TICK_S)
             with lock:
                 if core.finished:
-                    finish(run_dir, cfg, core.evaluations, core.totals, core.counts, eval_env, say,
+                    finish(run_dir, cfg, core.evaluations, asdict(core.totals), core.counts, eval_env, say,
                            core.hardware_evals)
                 _persist(state_path, core, metrics)
                 carry_out(core.announce(time.time()))  # the last word: done, or where it stopped
@@ -254,7 +255,7 @@ def _carry_out(d: Decisions, core: CoordinatorState, say: Any, metrics: Any, boa
         say(text)
     for kind, fields in d.metrics:
         metrics.write(json.dumps({"kind": kind, "time": time.time(), **fields}) + "\n")
-        board.metric(kind, fields, core.totals["counted"], core.learner_status)
+        board.metric(kind, fields, core.totals.counted, core.learner_status)
     for msg in d.announcements:
         data = encode(msg, shape.limits)
         announcement[core.keys.phase] = data

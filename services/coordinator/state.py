@@ -37,7 +37,7 @@ import hmac
 import secrets
 from collections import Counter
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 from common.arl.schedule import PhaseClock
@@ -82,6 +82,37 @@ Instruments = Callable[[tuple[int, Weights] | None, list[tuple[float, ...]]], di
 """``(V_P held as (version, weights) or None, hand-overs since the last evaluation) -> instruments``."""
 
 
+@dataclass
+class Totals:
+    """The coordinator's running totals of episode reports (persisted; ``summary.json``'s ``episodes``)."""
+
+    received: int = 0
+    """Training reports taken (counted or not)."""
+    counted: int = 0
+    uncounted: int = 0
+    """Training reports of a phase that was over, or on a ticket voided meanwhile."""
+    duplicates: int = 0
+    """Reports of an ``(actor_id, episode_id)`` seen before."""
+    steps: int = 0
+    adversary_steps: int = 0
+    adversary_decisions: int = 0
+    """``ceil(adversary_steps / adversary_action_repeat)`` per report: what actors' credits count."""
+    eval_episodes: int = 0
+    eval_ignored: int = 0
+    """Evaluation reports of a start already reported, or of no round."""
+    counted_sim: int = 0
+    counted_hardware: int = 0
+    """Counted episodes by provenance (``actor_kind``)."""
+
+    def count_kind(self, kind: str) -> None:
+        setattr(self, f"counted_{kind}", getattr(self, f"counted_{kind}") + 1)
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any]) -> Totals:
+        known = {f.name for f in fields(cls)}
+        return cls(**{k: int(v) for k, v in data.items() if k in known})
+
+
 def _counter(st: Status | None, name: str) -> float:
     if st is None:
         return 0.0
@@ -111,8 +142,7 @@ class CoordinatorState:
         # --- the clock, counts and tickets (persisted) ---------------------------------------------------
         self.clock = PhaseClock(arl.adversary_episodes, arl.protagonist_episodes, arl.iterations)
         self.counts: Counter[str] = Counter()  # "iteration/phase" -> episodes counted
-        self.totals = {"received": 0, "counted": 0, "uncounted": 0, "duplicates": 0, "steps": 0,
-                       "adversary_steps": 0, "adversary_decisions": 0, "eval_episodes": 0, "eval_ignored": 0}
+        self.totals = Totals()
         self.seq = 0
         self.evaluations: list[dict[str, Any]] = []
         self.last_eval: dict[str, Any] = {}
@@ -166,7 +196,7 @@ class CoordinatorState:
         for name in ("iteration", "phase", "episodes_in_phase"):
             setattr(self.clock, name, saved["clock"][name])
         self.counts.update(saved["counts"])
-        self.totals.update(saved["totals"])
+        self.totals = Totals.from_json(saved["totals"])
         # Past every seq it announced: heartbeats after the last state file are not in it, and receivers
         # ignore a seq at or below the one they applied (a restart alone, with the others still running,
         # went unheard until its seq caught up). A jump this large is confirmed at its phase queryable.
@@ -191,7 +221,7 @@ class CoordinatorState:
             self.active = EvalRound(int(was["number"]), int(was["iteration"]), bool(was["final"]), self.starts())
             self._again(self.active, "the coordinator restarted (its results were not saved)")
         self._log(f"resumed: iteration {self.clock.iteration}, phase {self.clock.phase}, "
-                  f"{self.totals['counted']} episodes counted")
+                  f"{self.totals.counted} episodes counted")
         return self._take()
 
     def snapshot(self) -> dict[str, Any]:
@@ -199,7 +229,7 @@ class CoordinatorState:
         a = self.active
         return {"clock": {"iteration": self.clock.iteration, "phase": self.clock.phase,
                           "episodes_in_phase": self.clock.episodes_in_phase},
-                "counts": dict(self.counts), "totals": self.totals, "seq": self.seq,
+                "counts": dict(self.counts), "totals": asdict(self.totals), "seq": self.seq,
                 "tickets": {"issued": self.issued, "reported": dict(self.reported)},
                 "eval": {"rounds": self.eval_rounds, "active": None if a is None else {
                     "number": a.number, "iteration": a.iteration, "final": a.final}}}
@@ -264,7 +294,7 @@ class CoordinatorState:
             self.drops.add("not_admitted")  # no actor of this run (never seen alive): nothing it says counts
             return self._take()
         if (r.actor_id, r.episode_id) in self.seen:
-            self.totals["duplicates"] += 1
+            self.totals.duplicates += 1
             return self._take()
         if r.is_eval and r.actor_id in self.hardware:  # on a robot, from the reset distribution: apart
             self.hardware_evals.append({"actor_id": r.actor_id, "robot_id": r.robot_id, "start": r.start,
@@ -290,20 +320,20 @@ class CoordinatorState:
         self.last_report_steps[r.actor_id] = max(self.last_report_steps.get(r.actor_id, 0), r.actor_steps)
         self._progress(r.actor_id)
         if r.is_eval:
-            self.totals["eval_episodes"] += 1
+            self.totals.eval_episodes += 1
             if active is not None and active.record(r):
                 self._metric("eval_episode", actor_id=r.actor_id, episode_id=r.episode_id, round=active.number,
                              start_index=r.start_index, protagonist_return=r.protagonist_return,
                              success=r.success, protagonist_steps=r.protagonist_steps,
                              protagonist_version=r.protagonist_version)
             else:
-                self.totals["eval_ignored"] += 1
+                self.totals.eval_ignored += 1
             return self._take()
         clock, arl = self.clock, self.arl
-        self.totals["received"] += 1
-        self.totals["steps"] += r.adversary_steps + r.protagonist_steps
-        self.totals["adversary_steps"] += r.adversary_steps
-        self.totals["adversary_decisions"] += -(-r.adversary_steps // arl.adversary_action_repeat)
+        self.totals.received += 1
+        self.totals.steps += r.adversary_steps + r.protagonist_steps
+        self.totals.adversary_steps += r.adversary_steps
+        self.totals.adversary_decisions += -(-r.adversary_steps // arl.adversary_action_repeat)
         counted = not clock.done and r.iteration == clock.iteration and r.phase == clock.phase
         if counted and not self.svc.free_running:
             mine = self.ticket_ids.get(r.actor_id, [])
@@ -312,11 +342,11 @@ class CoordinatorState:
                 mine.remove(r.episode_id)
         if counted:
             self.counts[f"{r.iteration}/{r.phase}"] += 1
-            self.totals["counted"] += 1
-            self.totals[f"counted_{r.actor_kind}"] = self.totals.get(f"counted_{r.actor_kind}", 0) + 1
+            self.totals.counted += 1
+            self.totals.count_kind(r.actor_kind)
             self.reported[r.actor_id] += 1
         else:
-            self.totals["uncounted"] += 1
+            self.totals.uncounted += 1
         self._metric("episode", actor_id=r.actor_id, episode_id=r.episode_id, iteration=r.iteration,
                      phase=r.phase, counted=counted, protagonist_return=r.protagonist_return,
                      adversary_return=r.adversary_return, success=r.success,
@@ -406,7 +436,7 @@ class CoordinatorState:
                          updates_per_s=self.updates_per_s(), actors=len(self.live.get("actor", ())),
                          versions=self.versions(),
                          learners={n: dict(s.counters) for n, s in self.learner_status.items()},
-                         **{f"counted_{k}": self.totals.get(f"counted_{k}", 0) for k in ACTOR_KINDS})
+                         **{f"counted_{k}": getattr(self.totals, f"counted_{k}") for k in ACTOR_KINDS})
         return self._take()
 
     def exit_code(self, now: float) -> int | None:
@@ -483,7 +513,8 @@ class CoordinatorState:
         return Status(
             run_id=self.svc.run_id, service=SERVICE, process_id=self.process_id, time=now,
             counters={"iteration": clock.iteration, "episodes_in_phase": clock.episodes_in_phase,
-                      "quota": clock.quota, "seq": self.seq, **{f"episodes_{k}": v for k, v in self.totals.items()},
+                      "quota": clock.quota, "seq": self.seq,
+                      **{f"episodes_{k}": v for k, v in asdict(self.totals).items()},
                       "actors": len(self.live.get("actor", ())), "transitions_per_s": self.transitions_per_s(),
                       "tickets_out": sum(self.outstanding(x) for x in self.credits),
                       "updates_per_s": self.updates_per_s(), "credit_pool": sum(self.credits.values()),
@@ -553,7 +584,7 @@ class CoordinatorState:
             st = self.learner_status[name]
             done_steps += _counter(st, "ingested") - _counter(st, "backlog")
         if learner_service(ADVERSARY) not in self.learners:  # a random adversary's steps are not sent anywhere
-            done_steps += self.totals["adversary_decisions"]  # an actor's credit counts policy decisions
+            done_steps += self.totals.adversary_decisions  # an actor's credit counts policy decisions
         pool = int(done_steps) + svc.max_lag_steps + self.written_off - self.credits_dead - sum(credits.values())
         if not holders:
             return changed
@@ -706,7 +737,7 @@ class CoordinatorState:
         if active.complete:
             ev = active.summary()
             ev["time"] = now
-            ev["episode"] = self.totals["counted"]  # exact: nobody trains while a round runs
+            ev["episode"] = self.totals.counted  # exact: nobody trains while a round runs
             ev["instruments"] = self._instruments()
             self.evaluations.append(ev)
             self._out.evaluation = ev
@@ -759,4 +790,4 @@ class CoordinatorState:
         return out
 
 
-__all__ = ["EXIT_TIMEOUT_S", "HANDOVER_TIMEOUT_S", "CoordinatorState", "Decisions"]
+__all__ = ["EXIT_TIMEOUT_S", "HANDOVER_TIMEOUT_S", "CoordinatorState", "Decisions", "Totals"]
