@@ -54,7 +54,7 @@ MAZE_LAYOUTS = ("corridor", "rooms", "serpentine")
 MAZE_EPISODES = 4_000
 """The maze's default budget per run (every method the same): the configs' own, docs/results.md's."""
 
-PAPER_MAZE = {"SAC": 0.27, "RA": 0.28, "ASAC10": 0.56}
+PAPER_MAZE = {"SAC": 0.27, "RA": 0.28, "ASAC10": 0.56, "ASAC100": 0.51, "ASAC1000": 0.59}
 """The paper's Table III success rates (after 10,000 episodes, its own maze), as docs/results.md quotes them."""
 
 DISENTANGLE_BUDGET = {"episodes": 5_000, "updates_per_step": 1.0}
