@@ -35,7 +35,7 @@ import json
 import secrets
 from collections import deque
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -50,7 +50,7 @@ from common.sac.networks import value_net_from_arrays
 from common.sac.replay import Batch, ReplayBuffer
 from common.service_config import ServiceRunConfig
 from services.guard import SeqSeen, network_shapes, weights_fit
-from services.runtime import write_json_atomic
+from services.runtime import counts_from_json, write_json_atomic
 
 UPDATES_PER_TURN = 8
 """Gradient steps between two looks at the queue: ingesting stays prompt while a backlog is paid."""
@@ -87,10 +87,6 @@ class Counters:
     seq_gaps: int = 0
     """Batch seqs not seen below the newest seen (lost in transit; a resent one fills its gap)."""
 
-    @classmethod
-    def from_json(cls, data: Mapping[str, Any]) -> Counters:
-        known = {f.name for f in fields(cls)}
-        return cls(**{k: int(v) for k, v in data.items() if k in known})
 
 
 @dataclass
@@ -317,7 +313,7 @@ class LearnerCore:
     def restore(self, saved: Mapping[str, Any], buffer: ReplayBuffer | None, where: str) -> str:
         """Resume from a checkpoint set's ``learner.json`` (and its replay, where it holds one); the agent is
         loaded by the caller. Returns the log line."""
-        self.counters = Counters.from_json(saved["counters"])
+        self.counters = counts_from_json(Counters, saved["counters"])
         self.learner.owed = float(saved["owed"])
         self.learner.updates = self.counters.updates
         if buffer is not None:

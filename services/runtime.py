@@ -16,9 +16,9 @@ import sys
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from common.atomic import atomic_write
 from common.envs.factory import make_env
@@ -210,3 +210,13 @@ def service_logger(service: str, process_id: str, fmt: str | None = None) -> log
 def log(service: str, process_id: str) -> Callable[[str], None]:
     """The info level of :func:`service_logger`: what a service's loop calls ``say``."""
     return service_logger(service, process_id).info
+
+
+C = TypeVar("C")
+
+
+def counts_from_json(cls: type[C], data: Any) -> C:
+    """A dataclass of integer counts from its saved JSON (a state file, a checkpoint): the fields it has
+    now, each as an int; a key it no longer has is ignored, a field the file lacks keeps its default."""
+    known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    return cls(**{k: int(v) for k, v in data.items() if k in known})

@@ -37,7 +37,7 @@ import hmac
 import secrets
 from collections import Counter
 from collections.abc import Callable, Mapping
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from common.arl.schedule import PhaseClock
@@ -46,6 +46,7 @@ from common.messages import ACTOR_KINDS, DropCounter, EpisodeReport, Phase, Phas
 from common.roles import ADVERSARY, PROTAGONIST, learner_service, learners_for
 from common.service_config import DONE_WAIT_MAX_S, ServiceRunConfig
 from services.coordinator.evaluation import EVALUATION, EvalRound
+from services.runtime import counts_from_json
 
 SERVICE = "coordinator"
 HANDOVER_TIMEOUT_S = 15.0
@@ -107,10 +108,6 @@ class Totals:
     def count_kind(self, kind: str) -> None:
         setattr(self, f"counted_{kind}", getattr(self, f"counted_{kind}") + 1)
 
-    @classmethod
-    def from_json(cls, data: Mapping[str, Any]) -> Totals:
-        known = {f.name for f in fields(cls)}
-        return cls(**{k: int(v) for k, v in data.items() if k in known})
 
 
 def _counter(st: Status | None, name: str) -> float:
@@ -196,7 +193,7 @@ class CoordinatorState:
         for name in ("iteration", "phase", "episodes_in_phase"):
             setattr(self.clock, name, saved["clock"][name])
         self.counts.update(saved["counts"])
-        self.totals = Totals.from_json(saved["totals"])
+        self.totals = counts_from_json(Totals, saved["totals"])
         # Past every seq it announced: heartbeats after the last state file are not in it, and receivers
         # ignore a seq at or below the one they applied (a restart alone, with the others still running,
         # went unheard until its seq caught up). A jump this large is confirmed at its phase queryable.
