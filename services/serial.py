@@ -41,11 +41,12 @@ import numpy as np
 
 from common.envs.starts import eval_starts
 from common.keys import RunKeys
-from common.messages import DropCounter, EpisodeReport, PhaseAnnouncement, Tickets, TransitionBatch
+from common.messages import DropCounter, EpisodeReport, Tickets, TransitionBatch
 from common.roles import ADVERSARY, DONE, EVALUATION, PROTAGONIST, ROLES, learner_service, learners_for
 from common.sac.agent import SACAgent
 from common.sac.numpy_policy import NumpyPolicy
 from common.service_config import ServiceRunConfig
+from services.actor.jobs import Jobs, NeedIds, Wait
 from services.actor.worker import EvalJob, Job, PolicySlot, StepGate, TrainJob, Worker, WorkerSpec
 from services.coordinator.state import CoordinatorState, Decisions, Instruments
 from services.learner_core import LearnerCore, Turn
@@ -108,11 +109,7 @@ class SerialRun:
                           limits=cfg.service.limits,
                           shape=None, arl=cfg.arl, env=cfg.env)
         self.worker = Worker(spec, env, self.gate, self, rng=np.random.default_rng(cfg.seed), serial=True)
-        self.phase: PhaseAnnouncement | None = None
-        self.pool: dict[tuple[int, str], list[int]] = {}  # ticket ids given, not started, by (iteration, phase)
-        self.ticket_used: set[int] = set()
-        self.started: Counter[tuple[int, str]] = Counter()
-        self.eval_taken: set[tuple[int, int]] = set()
+        self.jobs = Jobs(ACTOR)  # the last announcement, and what the actor started and holds
         self.seq = dict.fromkeys(ROLES, 0)
         self.counts: Counter[str] = Counter()  # the worker's counts (abandoned, reported, eval, drop:...)
 
@@ -154,7 +151,7 @@ class SerialRun:
         if version != slot.version:
             slot.version = version
             self.gate.using(0, role, version)
-        p = self.phase
+        p = self.jobs.phase
         slot.policy = self._evaluated() if role == PROTAGONIST and p is not None and p.phase == EVALUATION \
             else self.live[role]
 
@@ -185,46 +182,31 @@ class SerialRun:
     # --- the bus --------------------------------------------------------------------------------------------
 
     def _job(self) -> Job | str | None:
-        """The actor's next job by the last announcement (as ``Shared.take_work`` of services/actor/loop.py
-        decides it), :data:`DONE` at the end, None while there is none yet."""
-        p = self.phase
-        if p is None:
+        """The actor's next job by the last announcement (:meth:`services.actor.jobs.Jobs.next_job`, as the
+        actor process decides it), :data:`DONE` at the end, None while there is none yet."""
+        if self.jobs.phase is None:
             return None
-        if p.phase == DONE:
+        job = self.jobs.next_job()
+        if isinstance(job, NeedIds):
+            reply = self.coordinator.tickets_query(self.keys.tickets(ACTOR), Tickets(
+                run_id=self.svc.run_id, actor_id=ACTOR, secret=ACTOR, iteration=0, phase=ADVERSARY, ids=()))
+            if reply is not None:
+                self.jobs.add_tickets(reply)
+            job = self.jobs.next_job()
+        if job is None:
             return DONE
-        if p.phase == EVALUATION:
-            for index in (p.eval_starts or {}).get(ACTOR, ()):
-                if (p.eval_round, index) not in self.eval_taken:
-                    self.eval_taken.add((p.eval_round, index))
-                    return EvalJob(p.eval_round, p.eval_version, p.iteration, index, next(self.ids))
+        if isinstance(job, (NeedIds, Wait)):
             return None
-        tag = (p.iteration, p.phase)
-        if self.started[tag] >= (p.tickets or {}).get(ACTOR, 0):
-            return None
-        if not self.pool.get(tag):
-            self._fetch_tickets()
-        pool = self.pool.get(tag)
-        if not pool:
-            return None
-        ticket = pool.pop(0)
-        self.ticket_used.add(ticket)
-        self.started[tag] += 1
+        if isinstance(job, EvalJob):
+            return dataclasses.replace(job, episode_id=next(self.ids))
+        (iteration, phase), ticket = job
         for _ in range(STALL_SYNCS):  # the credit for the episode (granted at the first tick with a ticket out)
             if self._credit_left() > MOST_STEPS:
                 break
             self._sync()
         else:
             raise RuntimeError(f"the serial run stalled: no credit for the actor; {self._where()}")
-        return TrainJob(p.iteration, p.phase, ticket)
-
-    def _fetch_tickets(self) -> None:
-        ask = Tickets(run_id=self.svc.run_id, actor_id=ACTOR, secret=ACTOR, iteration=0, phase=ADVERSARY, ids=())
-        reply = self.coordinator.tickets_query(self.keys.tickets(ACTOR), ask)
-        if reply is None:
-            return
-        tag = (reply.iteration, reply.phase)
-        pool = self.pool.get(tag, [])
-        self.pool = {tag: pool + [i for i in reply.ids if i not in self.ticket_used and i not in pool]}
+        return TrainJob(iteration, phase, next(self.ids) if ticket is None else ticket)
 
     def _evaluated(self) -> NumpyPolicy:
         """The policy of the version the evaluation round fixed, from the weights the coordinator holds (as
@@ -235,7 +217,7 @@ class SerialRun:
         return self.evaluated[1]
 
     def _credit_left(self) -> int:
-        p = self.phase
+        p = self.jobs.phase
         if p is None or p.credits is None:
             return 1 << 62
         return p.credits.get(ACTOR, 0) - self.gate.steps
@@ -270,7 +252,7 @@ class SerialRun:
         for text in d.logs:
             self.say(text)
         for a in d.announcements:
-            self.phase = a
+            self.jobs.phase = a  # (in order: this bus loses and reorders nothing)
             self.gate.announce(a.phase, a.iteration, None if a.credits is None else a.credits.get(ACTOR, 0))
             for core in self.learners.values():
                 core.phase_applied(a)
@@ -282,7 +264,7 @@ class SerialRun:
         c = self.coordinator
         return (f"iteration {c.clock.iteration}, phase {c.clock.phase}, {c.clock.episodes_in_phase} of "
                 f"{c.clock.quota} counted, evaluating {c.active is not None}, announced "
-                f"{None if self.phase is None else self.phase.phase}")
+                f"{None if self.jobs.phase is None else self.jobs.phase.phase}")
 
 
 __all__ = ["ACTOR", "LivePolicy", "SerialRun"]

@@ -55,6 +55,7 @@ from common.messages import (
 from common.roles import learner_service, learners_for
 from common.service_config import run_shape
 from common.zenoh_session import open_session
+from services.actor.jobs import Jobs, NeedIds, Started, Wait
 from services.actor.retain import Retain
 from services.actor.worker import (
     EvalJob,
@@ -74,28 +75,16 @@ SERVICE = "actor"
 
 
 @dataclass
-class Shared:
+class Shared(Jobs):
     """State shared by the env workers (their threads here: a worker process's pump) and the subscribers of
-    one actor process."""
+    one actor process: what :class:`Jobs` decides, under a lock the workers wait on."""
 
-    actor_id: str
-    gate: StepGate
+    gate: StepGate = field(kw_only=True)
     lock: threading.Condition = field(default_factory=threading.Condition)
-    phase: PhaseAnnouncement | None = None
     episodes_reported: int = 0
     episodes_abandoned: int = 0
     next_episode: int = 0
-    started: dict[tuple[int, str], int] = field(default_factory=dict)
-    """Training episodes started in the current ``(iteration, phase)``: what tickets are compared with."""
-    eval_taken: set[tuple[int, int]] = field(default_factory=set)
-    """``(eval_round, start index)`` evaluation episodes this process has started."""
     eval_episodes: int = 0
-    hardware_eval_episodes: int = 0
-    """A hardware actor's own evaluation episodes per round (``robot.eval_episodes``), from the training
-    starts in turn: jobs with index ``-1 - i``."""
-    ticket_pool: dict[tuple[int, str], list[int]] = field(default_factory=dict)
-    """Ticket ids the coordinator gave this actor, not started yet, by ``(iteration, phase)``."""
-    ticket_used: set[int] = field(default_factory=set)
     ticket_waits: int = 0
     ticket_wait_s: float = 0.0
     transitions_sent: int = 0
@@ -111,45 +100,15 @@ class Shared:
                                    None if msg.credits is None else msg.credits.get(self.actor_id, 0))
                 self.lock.notify_all()
 
-    def take_work(self, stop: threading.Event) -> tuple[tuple[int, str], int | None] | EvalJob | NeedIds | None:
-        """Wait (lock held) for an evaluation start or a ticket: the job, or the ``(iteration, phase)`` of
-        the training episode to start and its ticket id (None when free-running); :data:`NEED_IDS` when
-        a ticket is announced whose id this actor has not fetched yet; None at the end."""
+    def take_work(self, stop: threading.Event) -> Started:
+        """Wait (lock held) for a job (:meth:`Jobs.next_job`); None at the end or on ``stop``."""
         t0 = time.monotonic()
         waited = False
         try:
             while not stop.is_set():
-                p = self.phase
-                if p is not None and p.phase in ("evaluation", "done") and p.eval_round > 0:
-                    # a hardware actor's own evaluation episodes of this round (also when the sim round
-                    # was over before this thread looked: the final round is followed by "done")
-                    for i in range(self.hardware_eval_episodes):
-                        if (p.eval_round, -1 - i) not in self.eval_taken:
-                            self.eval_taken.add((p.eval_round, -1 - i))
-                            return EvalJob(p.eval_round, p.eval_version, p.iteration, -1 - i)
-                if p is None or p.phase == "done":
-                    return None
-                if p.phase == "evaluation":
-                    for index in (p.eval_starts or {}).get(self.actor_id, ()):
-                        if (p.eval_round, index) not in self.eval_taken:
-                            self.eval_taken.add((p.eval_round, index))
-                            return EvalJob(p.eval_round, p.eval_version, p.iteration, index)
-                    waited = True
-                    self.lock.wait(0.1)
-                    continue
-                tag = (p.iteration, p.phase)
-                n = self.started.get(tag, 0)
-                if p.tickets is None:
-                    self.started = {tag: n + 1}
-                    return tag, None
-                if n < p.tickets.get(self.actor_id, 0):
-                    pool = self.ticket_pool.get(tag)
-                    if not pool:
-                        return NEED_IDS  # fetched outside the lock, then asked again
-                    ticket_id = pool.pop()
-                    self.ticket_used.add(ticket_id)
-                    self.started = {tag: n + 1}  # only the current phase's count matters
-                    return tag, ticket_id
+                job = self.next_job()
+                if not isinstance(job, Wait):
+                    return job  # (NEED_IDS: fetched outside the lock, then asked again)
                 waited = True
                 self.lock.wait(0.1)
             return None
@@ -157,13 +116,6 @@ class Shared:
             if waited:
                 self.ticket_waits += 1
                 self.ticket_wait_s += time.monotonic() - t0
-
-
-class NeedIds:
-    """What :meth:`Shared.take_work` returns when the coordinator must be asked for ticket ids."""
-
-
-NEED_IDS = NeedIds()
 
 
 def run(args: ServiceArgs) -> int:
@@ -179,7 +131,7 @@ def run(args: ServiceArgs) -> int:
     robot_id: str | None = args.extra.get("robot")
     n_workers = svc.envs_per_actor if robot_id is None else 1
     step_gate = StepGate(n_workers)
-    shared = Shared(actor_id, step_gate)
+    shared = Shared(actor_id, gate=step_gate)
     if robot_id is not None:
         shared.hardware_eval_episodes = svc.robot.eval_episodes
     secret = secrets.token_urlsafe(32)  # binds this actor id at the coordinator: only it gets its ticket ids
@@ -236,12 +188,7 @@ def run(args: ServiceArgs) -> int:
                     continue
                 new = max(new, 0)
                 with shared.lock:
-                    pool = shared.ticket_pool.setdefault((msg.iteration, msg.phase), [])
-                    fresh = [i for i in msg.ids if i not in shared.ticket_used and i not in pool]
-                    pool.extend(fresh)
-                    shared.ticket_pool = {k: v for k, v in shared.ticket_pool.items()
-                                          if k == (msg.iteration, msg.phase) or v}
-                    new += len(fresh)
+                    new += shared.add_tickets(msg)
             return new
 
         def on_weights(sample: zenoh.Sample) -> None:

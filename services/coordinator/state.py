@@ -109,7 +109,6 @@ class Totals:
         setattr(self, f"counted_{kind}", getattr(self, f"counted_{kind}") + 1)
 
 
-
 def _counter(st: Status | None, name: str) -> float:
     if st is None:
         return 0.0
@@ -647,7 +646,7 @@ class CoordinatorState:
                       f"more until it shows progress")
             self._metric("lease", event="expired", actor_id=actor, tickets=tickets, eval_starts=starts)
             expired = True
-        if active is not None and expired and self.eval_starts_expired > starts_before:
+        if active is not None and self.eval_starts_expired > starts_before:
             self._again(active, "evaluation starts were taken back at a lease's end")
         if expired:
             self._issue_tickets()
