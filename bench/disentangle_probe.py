@@ -23,8 +23,8 @@ writes one line per episode into ``DIR/probe.jsonl``: steps, how it ended (colli
 mean ``||a||_2`` and mean ``|a_i|`` of its actions, the largest S-O distance. The serial wiring runs its
 evaluation episodes (deterministic, from the test starts) on the training env too: their lines have
 ``start: explicit``. For ASAC a line covers the whole episode, adversary steps included (``metrics.jsonl``
-says which steps were whose). ``train --action-cost-scale X`` is a diagnostic that changes eq. (6) (the
-action cost times ``X``), never a remedy.
+says which steps were whose). The env's own ``action_cost`` (per radian; ``returns --action-cost X``,
+``train --set env.kwargs.action_cost=X``) weighs eq. (6)'s action penalty.
 
 ``summarize`` prints the recorder's lines per block of training episodes (evaluation episodes left out).
 
@@ -85,13 +85,15 @@ def _run(env: Disentangle, q: np.ndarray, actions: Any) -> dict[str, Any]:
 
 
 def cmd_returns(args: argparse.Namespace) -> None:
-    env = Disentangle()
+    env = Disentangle() if args.action_cost is None else Disentangle(action_cost=args.action_cost)
     gamma, horizon = env.config.gamma, env.config.horizon
-    print(f"eq. (6), gamma {gamma}, horizon {horizon}; discounted return from t = 0")
+    per_unit = env.config.action_cost * env.config.max_joint_step
+    print(f"eq. (6), gamma {gamma}, horizon {horizon}, action cost {env.config.action_cost} per rad; "
+          f"discounted return from t = 0")
     print(f"  stand still (a = 0) for the horizon:        {0.0:8.2f}")
     print(f"  collide at the first step:                  {-(1 - gamma ** (horizon + 1)) / (1 - gamma):8.2f}")
     print(f"  keep |a_i| = 1 on all joints for the horizon: "
-          f"{-np.sqrt(7) * (1 - gamma ** horizon) / (1 - gamma):8.2f}")
+          f"{-per_unit * np.sqrt(7) * (1 - gamma ** horizon) / (1 - gamma):8.2f}")
     for group, items in _escapes().items():
         for k, (q, acts) in enumerate(items):
             r = _run(env, q, list(acts))
@@ -188,21 +190,6 @@ class Recorder(gym.Wrapper):
         self.file.flush()
 
 
-class ActionCostScale(gym.Wrapper):
-    """A diagnostic, not the task: eq. (6)'s ``-||a||`` of a step that neither collides nor succeeds times
-    ``scale`` (collision penalty and success reward unchanged). ``train --action-cost-scale`` only."""
-
-    def __init__(self, env: gym.Env, scale: float) -> None:
-        super().__init__(env)
-        self.scale = scale
-
-    def step(self, action: Any) -> Any:
-        obs, r, term, trunc, info = self.env.step(action)
-        if not info["collision"] and not info["success"]:
-            r *= self.scale
-        return obs, r, term, trunc, info
-
-
 def cmd_train(args: argparse.Namespace) -> None:
     import common.arl.runner as runner
 
@@ -216,8 +203,6 @@ def cmd_train(args: argparse.Namespace) -> None:
         calls["n"] += 1
         if calls["n"] > 1:
             return env  # the first is the training env
-        if args.action_cost_scale != 1.0:
-            env = ActionCostScale(env, args.action_cost_scale)
         return Recorder(env, out / "probe.jsonl")
 
     runner.make_env = make_recorded
@@ -285,7 +270,9 @@ def cmd_score(args: argparse.Namespace) -> None:
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="cmd", required=True)
-    sub.add_parser("returns")
+    p = sub.add_parser("returns")
+    p.add_argument("--action-cost", type=float, default=None,
+                   help="the env's action_cost (per radian of joint travel; 50 is the old [-1, 1]^7 unit)")
     p = sub.add_parser("random")
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)
@@ -299,8 +286,6 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", required=True)
     p.add_argument("--set", action="append", default=[])
     p.add_argument("--quiet", action="store_true")
-    p.add_argument("--action-cost-scale", type=float, default=1.0,
-                   help="a diagnostic that changes the reward (not the task): -||a|| times this (default 1)")
     p = sub.add_parser("summarize")
     p.add_argument("dirs", nargs="+")
     p.add_argument("--block", type=int, default=100)

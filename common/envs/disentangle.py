@@ -46,7 +46,9 @@ Reward (eq. (6) of the paper) and episode
     ``reset(start="current")``), ``H = horizon`` and ``d`` the distance between the centres of S and O
     after the step: a collision gives ``-(1 - gamma**(H - t + 1)) / (1 - gamma)`` and terminates;
     otherwise ``d >= success_distance`` (0.5 m) gives ``+1``, terminates and sets ``info["success"]``;
-    otherwise the reward is ``-||a||_2`` of the (clipped) action in ``[-1, 1]^7`` units. A step that
+    otherwise the reward is ``-action_cost * ||delta_q||_2``, the norm of the step's commanded joint
+    deltas in radians (``max_joint_step`` times the clipped action; ``action_cost`` is 0.1 per radian
+    by default, see :class:`DisentangleConfig` for why). A step that
     reaches ``t + 1 == H`` without terminating is truncated. (Stepping on past the horizon without a
     reset keeps working; a collision there costs what it costs at ``t = H``, ``-1``, rather than the
     formula's 0 or positive values.) The centre of S is the centroid of its
@@ -224,12 +226,26 @@ class DisentangleConfig:
     joint for an action of 1; ``check_spacing`` (m) the most any point of robot, gripper or S moves
     between two collision checks; ``starts_file`` a starts file other than the packaged one;
     ``render_width`` and ``render_height`` the size of ``render()`` images.
+
+    ``action_cost`` weighs eq. (6)'s action penalty ``-||a||_2``, with ``a`` the paper's action, the joint
+    deltas, in radians: the reward is ``-action_cost * max_joint_step * ||a||_2`` for an action ``a`` in
+    ``[-1, 1]^7``. The paper gives neither unit nor weight ("a small action penalty ... to encourage
+    smaller steps"); its own table bounds them. Its training returns at ~90 % success are positive (SAC
+    0.44 at 90.5 %, ASAC100 ``H_A = 1`` 0.70 at 94.9 %), so with failures between -2 and -5 a successful
+    episode returns 0.70-1.0 there (SAC's row) and 0.85-1.0 (ASAC100's): its action cost is at most
+    0.13-0.27 of the ``+1``. The planner's ways out here cost 1.12 rad of ``sum ||delta_q||_2`` (39-43
+    steps), so ``action_cost`` must be at most ~0.12 per radian to fit both rows; the default 0.1 does
+    (a way out then returns +0.59 discounted, +0.89 undiscounted). Read literally in radians
+    (``action_cost = 1``) a way out returns -0.2, and in ``[-1, 1]^7`` units (``action_cost = 1 /
+    max_joint_step = 50``, this env's first default) -44: below standing still's 0 in both, so that
+    the optimum of the reward is never to leave (docs/results.md, *Disentangling at CPU scale*).
     """
 
     gamma: float = 0.99
     horizon: int = 100
     max_joint_step: float = 0.02
     success_distance: float = 0.5
+    action_cost: float = 0.1
     check_spacing: float = 0.005
     starts_file: str | None = None
     render_width: int = 320
@@ -245,6 +261,8 @@ class DisentangleConfig:
             errors.append(f"max_joint_step: must be in (0, 0.2] rad, got {self.max_joint_step}")
         if not self.success_distance > 0.0:
             errors.append(f"success_distance: must be positive, got {self.success_distance}")
+        if not (0.0 <= self.action_cost < math.inf):
+            errors.append(f"action_cost: must be a finite number >= 0 (per radian), got {self.action_cost}")
         if not 0.0005 <= self.check_spacing <= 0.01:
             errors.append(f"check_spacing: must be in [0.0005, 0.01] m (the clearances are ~1 cm), "
                           f"got {self.check_spacing}")
@@ -317,6 +335,7 @@ class Disentangle(gym.Env):
         self._step_scale = float(self.config.max_joint_step)
         self._spacing = float(self.config.check_spacing)
         self._success_distance = float(self.config.success_distance)
+        self._action_cost = float(self.config.action_cost) * self._step_scale  # per unit of ||a||_2
         self._o_centre = np.array(O_CENTRE)
         self._q = np.zeros(N_JOINTS)
         self._t = 0
@@ -469,7 +488,7 @@ class Disentangle(gym.Env):
             reward = 1.0
             success = True
         else:
-            reward = -math.sqrt(norm2)
+            reward = -self._action_cost * math.sqrt(norm2)
         terminated = collided or success
         truncated = (not terminated) and self._t >= self.horizon
         info = {"success": success, "collision": collided, "distance": distance, "t": t, "checks": checks}
