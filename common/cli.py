@@ -155,9 +155,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("table", choices=["maze", "disentangle"],
                    help="maze: Table III (SAC, RA, RA-hold, ASAC10/100/1000, default and paper adversary) on each "
                         "layout; disentangle: SAC vs ASAC10 with H_A = 1, 5, 10 at a CPU budget")
-    p.add_argument("--seeds", type=int, nargs="+", default=None, help="seeds (default: 0-4 maze, 0 1 disentangle)")
+    from common.arl.reproduce import DISENTANGLE_BUDGET, DISENTANGLE_SEEDS, MAZE_EPISODES
+
+    p.add_argument("--seeds", type=int, nargs="+", default=None,
+                   help=f"seeds (default: 0-4 maze, {' '.join(map(str, DISENTANGLE_SEEDS))} disentangle)")
     p.add_argument("--episodes", type=int, default=None,
-                   help="episodes per run, the same for every method (default: 4000 maze, 5000 disentangle)")
+                   help=f"episodes per run, the same for every method (default: {MAZE_EPISODES} maze, "
+                        f"{int(DISENTANGLE_BUDGET['episodes'])} disentangle)")
     p.add_argument("--jobs", type=int, default=1, help="runs at once, each in its own processes (default 1)")
     p.add_argument("--out", default=None, help="the set's directory (default: runs/reproduce-TABLE)")
     p.add_argument("--train", action="store_true", help="run each with arl train (one process), not arl run")

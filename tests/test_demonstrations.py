@@ -18,6 +18,8 @@ from common.messages import DropCounter
 from common.service_config import load_service_config
 from services.learner_core import LearnerCore
 
+COST = 0.1 * 0.02  # the env's reward per unit of ||a||_2: action_cost (0.1 per radian) x max_joint_step (rad)
+
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 SAC = CONFIGS / "disentangle-sac.yaml"
 ON = ("protagonist.demonstrations={source: escapes, fraction: 0.25}",)
@@ -79,7 +81,7 @@ def test_the_demonstrations_are_the_training_escapes_and_never_the_test_ones(env
         assert demos["terminated"][hi - 1] and not demos["terminated"][lo:hi - 1].any()
         assert demos["rewards"][hi - 1] == 1.0
         np.testing.assert_allclose(demos["rewards"][lo:hi - 1],
-                                   -np.linalg.norm(demos["actions"][lo:hi - 1], axis=1), rtol=1e-5)
+                                   -COST * np.linalg.norm(demos["actions"][lo:hi - 1], axis=1), rtol=1e-5)
     # no test start, and no test escape action, anywhere in them
     states = np.concatenate([demos["obs"], demos["next_obs"]])
     for q in test:

@@ -36,6 +36,7 @@ from common.envs.disentangle_starts import (
 from common.envs.starts import CURRENT, EVAL, TRAIN, eval_starts, horizon
 
 HOME = np.zeros(N_JOINTS)  # arm straight up: collision-free, the S 1 m above the O
+COST = 0.1 * 0.02  # the reward per unit of ||a||_2: action_cost (0.1 per radian) times max_joint_step (rad)
 DATA = json.loads(STARTS_FILE.read_text())
 ALL_STARTS = DATA["train"] + DATA["test"]
 
@@ -134,15 +135,50 @@ def test_actions_are_scaled_and_penalised_by_their_norm(never_done: Disentangle)
     np.testing.assert_allclose(e.configuration, HOME + 0.02 * a, atol=1e-12)
     np.testing.assert_allclose(obs, (HOME + 0.02 * a).astype(np.float32))
     assert obs.dtype == np.float32 and obs in e.observation_space
-    assert reward == pytest.approx(-np.linalg.norm(a))
+    assert reward == pytest.approx(-COST * np.linalg.norm(a))
     assert not terminated and not truncated and not info["success"] and not info["collision"]
     # Outside the box the action is clipped, and so is its penalty.
     e.reset(options={"start": HOME})
     _, reward, _, _, _ = e.step(np.array([3.0, -2.0, 0.0, 0.0, 0.0, 0.0, 0.0]))
     np.testing.assert_allclose(e.configuration, HOME + 0.02 * np.array([1.0, -1.0, 0, 0, 0, 0, 0]), atol=1e-12)
-    assert reward == pytest.approx(-math.sqrt(2.0))
+    assert reward == pytest.approx(-COST * math.sqrt(2.0))
     _, reward, _, _, _ = e.step(np.zeros(N_JOINTS))
     assert reward == 0.0
+
+
+def test_action_cost_is_per_radian_of_joint_travel():
+    a = np.array([0.5, -1.0, 0.25, 0.0, 0.1, -0.3, 1.0])
+    for kwargs, per_unit in (({"action_cost": 50.0}, 1.0), ({"action_cost": 1.0, "max_joint_step": 0.05}, 0.05),
+                             ({"action_cost": 0.0}, 0.0)):
+        e = Disentangle(success_distance=100.0, **kwargs)
+        try:
+            e.reset(options={"start": HOME})
+            _, reward, _, _, _ = e.step(a)
+            assert reward == pytest.approx(-per_unit * np.linalg.norm(a)), kwargs
+        finally:
+            e.close()
+    for bad in (-0.1, float("nan"), float("inf")):
+        with pytest.raises(ConfigError, match="action_cost"):
+            Disentangle(action_cost=bad)
+
+
+def test_a_way_out_is_worth_more_than_standing_still(env: Disentangle):
+    """The point of the default ``action_cost``: every stored way out's discounted return is positive
+    (standing still returns 0), and at the old ``[-1, 1]^7`` unit (``action_cost = 50``) every one's is not."""
+    gamma = env.config.gamma
+    for group in ("train", "test"):
+        for record in DATA[group]:
+            actions = [np.array(a) for a in record["escape"]["actions"]]
+            env.reset(options={"start": np.array(record["q"])})
+            ret = 0.0
+            for k, a in enumerate(actions):
+                _, reward, terminated, _, info = env.step(a)
+                ret += gamma**k * reward
+            assert info["success"]
+            norms = sum(gamma**k * np.linalg.norm(a) for k, a in enumerate(actions[:-1]))
+            assert ret == pytest.approx(gamma ** (len(actions) - 1) - COST * norms)
+            assert 0.4 < ret < 1.0, (group, ret)
+            assert gamma ** (len(actions) - 1) - 50 * 0.02 * norms < 0.0
 
 
 def test_max_joint_step_sets_the_scale():
@@ -194,7 +230,7 @@ def test_collision_penalty_depends_on_the_step_index():
                 _, reward, terminated, truncated, info = e.step(push)
                 if terminated:
                     break
-                assert reward == pytest.approx(-np.linalg.norm(push))
+                assert reward == pytest.approx(-COST * np.linalg.norm(push))
             assert info["collision"] and not info["success"] and not truncated
             t = info["t"]
             assert reward == pytest.approx(collision_penalty(gamma, h, t))
@@ -315,7 +351,7 @@ def test_every_start_is_free_entangled_and_has_a_way_out(env: Disentangle, recor
         assert terminated == (k == len(actions) - 1)
         assert not truncated
     assert info["success"] and info["distance"] >= 0.5 and rewards[-1] == 1.0
-    np.testing.assert_allclose(rewards[:-1], [-np.linalg.norm(a) for a in actions[:-1]])
+    np.testing.assert_allclose(rewards[:-1], [-COST * np.linalg.norm(a) for a in actions[:-1]])
     s = env.s_centre()
     assert np.linalg.norm(s - np.array(O_CENTRE)) == pytest.approx(info["distance"])
 
