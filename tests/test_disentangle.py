@@ -172,7 +172,7 @@ def test_a_way_out_is_worth_more_than_standing_still(env: Disentangle):
             env.reset(options={"start": np.array(record["q"])})
             ret = 0.0
             for k, a in enumerate(actions):
-                _, reward, terminated, _, info = env.step(a)
+                _, reward, _, _, info = env.step(a)
                 ret += gamma**k * reward
             assert info["success"]
             norms = sum(gamma**k * np.linalg.norm(a) for k, a in enumerate(actions[:-1]))

@@ -251,6 +251,15 @@ class DisentangleConfig:
     render_width: int = 320
     render_height: int = 240
 
+    def collision_penalty(self, t: int) -> float:
+        """Eq. (6)'s reward for a collision at step ``t`` (0-based; past the horizon, its value at ``t = H``)."""
+        return -(1.0 - self.gamma ** max(1, self.horizon - t + 1)) / (1.0 - self.gamma)
+
+    def action_penalty(self, norm: float) -> float:
+        """Eq. (6)'s reward for a step that neither collides nor succeeds, ``norm`` being ``||a||_2`` of the
+        clipped action in ``[-1, 1]^7``."""
+        return -self.action_cost * self.max_joint_step * norm
+
     def validate(self) -> list[str]:
         errors = []
         if not 0.0 < self.gamma < 1.0:
@@ -331,11 +340,9 @@ class Disentangle(gym.Env):
             low=self.lower.astype(np.float32), high=self.upper.astype(np.float32), dtype=np.float32
         )
         self.action_space = spaces.Box(low=-1.0, high=1.0, shape=(N_JOINTS,), dtype=np.float32)
-        self._gamma = float(self.config.gamma)
         self._step_scale = float(self.config.max_joint_step)
         self._spacing = float(self.config.check_spacing)
         self._success_distance = float(self.config.success_distance)
-        self._action_cost = float(self.config.action_cost) * self._step_scale  # per unit of ||a||_2
         self._o_centre = np.array(O_CENTRE)
         self._q = np.zeros(N_JOINTS)
         self._t = 0
@@ -483,12 +490,12 @@ class Disentangle(gym.Env):
         if collided:
             # (past the horizon, stepping on without a reset, the exponent would reach 0 and the
             # penalty vanish: it stays at its value for t = H instead)
-            reward = -(1.0 - self._gamma ** max(1, self.horizon - t + 1)) / (1.0 - self._gamma)
+            reward = self.config.collision_penalty(t)
         elif distance >= self._success_distance:
             reward = 1.0
             success = True
         else:
-            reward = -self._action_cost * math.sqrt(norm2)
+            reward = self.config.action_penalty(math.sqrt(norm2))
         terminated = collided or success
         truncated = (not terminated) and self._t >= self.horizon
         info = {"success": success, "collision": collided, "distance": distance, "t": t, "checks": checks}

@@ -124,9 +124,9 @@ class HardwareEnv(gym.Env):
     def __init__(self, link: RobotLink, robot: RobotConfig, env_kwargs: dict[str, Any], stop: threading.Event,
                  say: Callable[[str], None]) -> None:
         self.link, self.cfg, self.stop, self.say = link, robot, stop, say
-        task = parse(DisentangleConfig, dict(env_kwargs), source="env.kwargs")
+        self.task = task = parse(DisentangleConfig, dict(env_kwargs), source="env.kwargs")
         self.horizon = int(task.horizon)
-        self._gamma, self._scale = float(task.gamma), float(task.max_joint_step)
+        self._scale = float(task.max_joint_step)
         self._success_distance = float(task.success_distance)
         self._starts = load_starts(task.starts_file)
         self.kin = ArmKinematics()
@@ -223,8 +223,7 @@ class HardwareEnv(gym.Env):
         info["distance"] = distance = self.kin.distance(self._measured)
         if js.state == "protective_stop":
             info["collision"] = True
-            penalty = -(1.0 - self._gamma ** max(1, self.horizon - t + 1)) / (1.0 - self._gamma)
-            return obs, penalty, True, False, self._stopped(info, "protective_stop")
+            return obs, self.task.collision_penalty(t), True, False, self._stopped(info, "protective_stop")
         if js.state == "estop":
             return obs, 0.0, False, True, self._stopped(info, "estop")
         if js.state not in ("ready", "moving"):
@@ -233,7 +232,7 @@ class HardwareEnv(gym.Env):
         if distance >= self._success_distance:
             info["success"] = True
             return obs, 1.0, True, False, info
-        return obs, -float(np.linalg.norm(a_clipped)), False, self._t >= self.horizon, info
+        return obs, self.task.action_penalty(float(np.linalg.norm(a_clipped))), False, self._t >= self.horizon, info
 
     def _stopped(self, info: dict[str, Any], reason: str) -> dict[str, Any]:
         self.stops[reason] += 1
