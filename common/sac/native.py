@@ -67,7 +67,7 @@ def _flags() -> list[str]:
     rpath = [f"-Wl,-rpath,{p}" for p in cpp_extension.library_paths()]
     abi = f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}"
     return [
-        "-O3", "-march=native", "-std=c++20", "-shared", "-fPIC", "-DNDEBUG", abi, *includes, *libs, *rpath,
+        "-O3", "-march=native", "-fno-math-errno", "-std=c++20", "-shared", "-fPIC", "-DNDEBUG", abi, *includes, *libs, *rpath,
         "-lc10", "-ltorch_cpu",
     ]  # fmt: skip
 
