@@ -247,7 +247,7 @@ struct LossSums {
 };
 
 // One Adam step (torch.optim.Adam's formulas) over the flat buffers, then polyak (state: sac_steps').
-void adam_and_polyak_raw(at::TensorList state, double lr, double beta1, double beta2, double eps, double tau) {
+__attribute__((noinline)) void adam_and_polyak_raw(at::TensorList state, double lr, double beta1, double beta2, double eps, double tau) {
   float* __restrict__ p = state[2].data_ptr<float>();
   const float* __restrict__ g = state[3].data_ptr<float>();
   float* __restrict__ m = state[4].data_ptr<float>();
