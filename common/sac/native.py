@@ -19,6 +19,7 @@ from __future__ import annotations
 import fcntl
 import hashlib
 import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -66,9 +67,11 @@ def _flags() -> list[str]:
     libs = [f"-L{p}" for p in cpp_extension.library_paths()]
     rpath = [f"-Wl,-rpath,{p}" for p in cpp_extension.library_paths()]
     abi = f"-D_GLIBCXX_USE_CXX11_ABI={int(torch._C._GLIBCXX_USE_CXX11_ABI)}"
+    # x86: let the loops use 512-bit vectors where the CPU has them (gcc and clang default to 256)
+    wide = ["-mprefer-vector-width=512"] if platform.machine().lower() in ("x86_64", "amd64") else []
     return [
-        "-O3", "-march=native", "-fno-math-errno", "-std=c++20", "-shared", "-fPIC", "-DNDEBUG", abi, *includes, *libs, *rpath,
-        "-lc10", "-ltorch_cpu",
+        "-O3", "-march=native", *wide, "-fno-math-errno", "-std=c++20", "-shared", "-fPIC", "-DNDEBUG", abi,
+        *includes, *libs, *rpath, "-lc10", "-ltorch_cpu",
     ]  # fmt: skip
 
 

@@ -197,7 +197,7 @@ void colsum(const float* g, int64_t rows, int64_t h, float* out, double* sums) {
 
 // Vector-Jacobian product of mlp_forward for dL/d out = g (nc, m, dim[L]) on the first m of the forward's
 // fwd_rows rows: parameter gradients from the first `rows` rows into gw / gb (Mlp-shaped: gw[j] + c ...),
-// each layer's ReLU backward and the next bias gradient in one pass. Returns dL/dz0 (nc, m, dim[1]): in
+// each layer's ReLU backward and the next bias gradient (summed in double) in one pass. Returns dL/dz0 (nc, m, dim[1]): in
 // buf_a or buf_b (each nc m widest floats), or g itself for one layer.
 float* mlp_backward(const Mlp& net, const Mlp& grad, const float* x, int64_t ldx, int64_t x_copy_stride,
                     float* const* acts, int64_t fwd_rows, float* g, int64_t m, int64_t rows, float* buf_a,
@@ -215,6 +215,7 @@ float* mlp_backward(const Mlp& net, const Mlp& grad, const float* x, int64_t ldx
       gemm(true, false, din, dout, rows, xc, ld, gc, dout, 0.0f, grad.w[j] + c * din * dout, dout);
       if (j == net.layers - 1) colsum(gc, rows, dout, grad.b[j] + c * dout, sums);
       if (j == 0) continue;
+      std::fill(sums, sums + din, 0.0);
       // through the layer (g W^T), then through the ReLU that produced x, summing the bias gradient below
       float* tc = through + c * m * din;
       if (dout == 1) {  // an outer product
@@ -223,6 +224,9 @@ float* mlp_backward(const Mlp& net, const Mlp& grad, const float* x, int64_t ldx
           const float* __restrict__ xr = xc + r * ld;
           float* __restrict__ tr = tc + r * din;
           for (int64_t i = 0; i < din; ++i) tr[i] = xr[i] > 0.0f ? gr * wc[i] : 0.0f;
+          if (r < rows) {
+            for (int64_t i = 0; i < din; ++i) sums[i] += tr[i];
+          }
         }
       } else {
         gemm(false, true, m, din, dout, gc, dout, wc, dout, 0.0f, tc, din);
@@ -230,9 +234,12 @@ float* mlp_backward(const Mlp& net, const Mlp& grad, const float* x, int64_t ldx
           const float* __restrict__ xr = xc + r * ld;
           float* __restrict__ tr = tc + r * din;
           for (int64_t i = 0; i < din; ++i) tr[i] = xr[i] > 0.0f ? tr[i] : 0.0f;
+          if (r < rows) {
+            for (int64_t i = 0; i < din; ++i) sums[i] += tr[i];
+          }
         }
       }
-      colsum(tc, rows, din, grad.b[j - 1] + c * din, sums);
+      for (int64_t i = 0; i < din; ++i) grad.b[j - 1][c * din + i] = static_cast<float>(sums[i]);
     }
     if (j > 0) {
       g = through;
