@@ -197,8 +197,8 @@ void colsum(const float* g, int64_t rows, int64_t h, float* out, double* sums) {
 
 // Vector-Jacobian product of mlp_forward for dL/d out = g (nc, m, dim[L]) on the first m of the forward's
 // fwd_rows rows: parameter gradients from the first `rows` rows into gw / gb (Mlp-shaped: gw[j] + c ...),
-// each layer's ReLU backward and the next bias gradient (summed in double) in one pass. Returns dL/dz0 (nc, m, dim[1]): in
-// buf_a or buf_b (each nc m widest floats), or g itself for one layer.
+// each layer's ReLU backward and the next bias gradient (summed in double) in one pass. Returns dL/dz0
+// (nc, m, dim[1]): in buf_a or buf_b (each nc m widest floats), or g itself for one layer.
 float* mlp_backward(const Mlp& net, const Mlp& grad, const float* x, int64_t ldx, int64_t x_copy_stride,
                     float* const* acts, int64_t fwd_rows, float* g, int64_t m, int64_t rows, float* buf_a,
                     float* buf_b, double* sums) {
@@ -254,7 +254,9 @@ struct LossSums {
 };
 
 // One Adam step (torch.optim.Adam's formulas) over the flat buffers, then polyak (state: sac_steps').
-__attribute__((noinline)) void adam_and_polyak_raw(at::TensorList state, double lr, double beta1, double beta2, double eps, double tau) {
+// Out of line: inlined into cpu_steps, gcc no longer vectorises these loops.
+__attribute__((noinline)) void adam_and_polyak_raw(at::TensorList state, double lr, double beta1, double beta2,
+                                                   double eps, double tau) {
   float* __restrict__ p = state[2].data_ptr<float>();
   const float* __restrict__ g = state[3].data_ptr<float>();
   float* __restrict__ m = state[4].data_ptr<float>();
@@ -302,10 +304,11 @@ Tensor cpu_steps(const CpuArgs& a, at::TensorList state, at::TensorList batch, i
   if (!noise.is_contiguous() || obs.stride(1) != 1 || next_obs.stride(1) != 1 || actions.stride(1) != 1) return {};
   if (!cpu_float_contiguous(&state[0], 9)) return {};
   using Group = std::pair<const Tensor*, int64_t>;
-  for (auto [ts, count] : std::initializer_list<Group>{{a.actor_w, a.la}, {a.actor_b, a.la}, {a.qf_w, a.lq}, {a.qf_b, a.lq},
-                           {a.target_w, a.lq}, {a.target_b, a.lq}, {a.vf_w, a.lv}, {a.vf_b, a.lv},
-                           {a.actor_gw, a.la}, {a.actor_gb, a.la}, {a.qf_gw, a.lq}, {a.qf_gb, a.lq},
-                           {a.vf_gw, a.lv}, {a.vf_gb, a.lv}}) {
+  const std::initializer_list<Group> groups{
+      {a.actor_w, a.la}, {a.actor_b, a.la}, {a.qf_w, a.lq},     {a.qf_b, a.lq},     {a.target_w, a.lq},
+      {a.target_b, a.lq}, {a.vf_w, a.lv},   {a.vf_b, a.lv},     {a.actor_gw, a.la}, {a.actor_gb, a.la},
+      {a.qf_gw, a.lq},    {a.qf_gb, a.lq},  {a.vf_gw, a.lv},    {a.vf_gb, a.lv}};
+  for (auto [ts, count] : groups) {
     if (!cpu_float_contiguous(ts, count)) return {};
   }
   if (a.qf_w[a.lq - 1].size(-1) != 1 || a.vf_w[a.lv - 1].size(-1) != 1) return {};
