@@ -2,11 +2,13 @@
 
 The same computation as :func:`common.sac.scripted.sac_steps`, registered as the custom op
 ``torch.ops.arl_sac.sac_steps``. Two paths: the generic one is that function line for line as ATen calls
-from C++ (any device ATen supports: CUDA included, unmeasured); on the CPU (float32), the element-wise
-work between the matrix products runs as a few fused loops instead of ~230 small ATen ops a step (the
-actor head, the losses' gradients, bias + ReLU, ReLU backward + bias gradient, Adam + polyak), with the
-same formulas. Tests run both paths on the CPU (``SACAgent._native_generic``). Kept as a Python string
-so that it ships with the package like any module.
+from C++ (any device ATen supports: CUDA included, unmeasured); on the CPU (float32, contiguous
+parameters) a whole step runs on raw pointers, with no ATen op inside it: the matrix products call the
+BLAS ``sgemm_`` that torch links (MKL in the PyPI wheels; weakly linked: where there is none, the generic
+path runs), the element-wise work between them runs as a few fused loops (the actor head, the losses'
+gradients, bias + ReLU, ReLU backward + bias gradient, Adam + polyak), with the same formulas, and every
+intermediate lives in a per-thread workspace reused from call to call. Tests run both paths on the CPU
+(``SACAgent._native_generic``). Kept as a Python string so that it ships with the package like any module.
 """
 
 SOURCE = r"""
