@@ -348,6 +348,32 @@ def test_fast_update_equals_the_autograd_reference_update(
 
 
 @pytest.mark.parametrize("impl", IMPLS)
+def test_fast_update_stays_with_the_reference_over_many_updates(impl: str) -> None:
+    """300 updates (60 calls of 5, batch 256, the disentangling task's shapes and a sparse reward): the
+    fast path's value net and temperature stay within 1e-3 of the autograd reference's, so an error that
+    accumulates (Adam's state, the polyak step, the temperature) shows up here even where one update
+    agrees (a long run that diverged was checked this way). Single parameters are not compared: Adam's
+    ``m / sqrt(v)`` turns the rounding of a near-zero gradient into a full ``lr`` step either way, and a
+    few actor weights drift apart by up to ~0.02 in both directions without changing what the nets compute."""
+    obs_dim = act_dim = 7
+    agents = {fast: fast_agent(obs_dim, act_dim, SACConfig(fast=fast, fast_impl=impl), seed=0)  # type: ignore[arg-type]
+              for fast in (True, False)}
+    g = torch.Generator().manual_seed(1)
+    probe = (torch.rand(64, obs_dim, generator=torch.Generator().manual_seed(9)) * 2 - 1).numpy()
+    for _ in range(60):
+        n = 5 * 256
+        obs, act = torch.rand(n, obs_dim, generator=g) * 2 - 1, torch.rand(n, act_dim, generator=g) * 2 - 1
+        rew = -0.002 * act.norm(dim=1) + (torch.rand(n, generator=g) < 0.01).float()
+        batch = Batch(obs, act, rew, obs + 0.02 * act, (torch.rand(n, generator=g) < 0.02).float(), torch.zeros(n))
+        for agent in agents.values():
+            agent.update(batch, n_updates=5)
+    fast, plain = agents[True], agents[False]
+    np.testing.assert_allclose(fast.value(probe), plain.value(probe), rtol=1e-3, atol=1e-3)
+    assert abs(float(fast.log_alpha) - float(plain.log_alpha)) < 1e-4
+    assert float(np.abs(fast.value(probe)).mean()) > 1.0  # the values did move far from their start
+
+
+@pytest.mark.parametrize("impl", IMPLS)
 def test_n_updates_in_one_call_equal_the_same_updates_one_by_one(impl: str) -> None:
     """update(batch of k * n rows, n_updates=k) is k updates on consecutive row blocks, with the noise of
     one draw of k blocks: the same as k single updates fed those blocks and that noise."""
