@@ -172,9 +172,11 @@ _RUN_NAME = re.compile(r"^(?P<method>.+)-seed(?P<seed>\d+)$")
 
 
 def set_curves(set_dir: str | Path, out: str | Path | None = None,
-               per_iteration: dict[str, int] | None = None) -> str | None:
+               per_iteration: dict[str, int] | None = None,
+               ylabel: str = "success rate, uniform starts") -> str | None:
     """``curves.png`` of a set: success over episodes, mean ± s.e. over seeds, per method
-    (``per_iteration``: episodes per iteration of each method, for evaluations that carry no episode count)."""
+    (``per_iteration``: episodes per iteration of each method, for evaluations that carry no episode count;
+    its order is the curves' order, and so their colours, as in the set's other figures)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -189,8 +191,10 @@ def set_curves(set_dir: str | Path, out: str | Path | None = None,
             by_method.setdefault(m["method"], []).append(evaluations)
     if not by_method:
         return None
+    order = [m for m in per_iteration or {} if m in by_method] + sorted(set(by_method) - set(per_iteration or {}))
     fig, ax = plt.subplots(figsize=(6, 3.6))
-    for method, runs in by_method.items():
+    for method in order:
+        runs = by_method[method]
         n = min(len(r) for r in runs)
         episodes = np.array([_episode_of(e, (per_iteration or {}).get(method, 0)) for e in runs[0][:n]])
         success = np.array([[e["success_rate"] for e in r[:n]] for r in runs])
@@ -199,7 +203,7 @@ def set_curves(set_dir: str | Path, out: str | Path | None = None,
         ax.plot(episodes, mean, label=f"{method} ({len(runs)} seeds)")
         ax.fill_between(episodes, mean - se, mean + se, alpha=0.25)
     ax.set_xlabel("episodes")
-    ax.set_ylabel("success rate, uniform starts")
+    ax.set_ylabel(ylabel)
     ax.set_ylim(0, 1)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -507,7 +511,8 @@ def _disentangle_report(out: Path, spec: Any, done: list[Any], mean_se: Any) -> 
                   f"*Success of the trained protagonist from each training and test start ({TRIALS} trials of "
                   "its stochastic policy each), mean ± s.e. over seeds.*", ""]
         curves = set_curves(out, out / "disentangle-curves.png",
-                            per_iteration={r.method.name: r.shape["K_A"] + r.shape["K_P"] for r in done})
+                            per_iteration={r.method.name: r.shape["K_A"] + r.shape["K_P"] for r in done},
+                            ylabel="success rate, the 4 test starts")
         if curves:
             lines += ["![learning curves](disentangle-curves.png)", "",
                       "*Evaluation success (deterministic, the 4 test starts) over episodes, mean ± s.e.*", ""]
