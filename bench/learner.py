@@ -22,7 +22,7 @@ the first thread count given.
     .venv/bin/python bench/learner.py --quick         # 3 rounds x 300 steps: under a minute
     .venv/bin/python bench/learner.py --threads 1,2   # also at 2 threads (see docs/benchmarks.md)
     .venv/bin/python bench/learner.py --quick --script --eager --plain   # also our other update paths
-    .venv/bin/python bench/learner.py --quick --cpu-time   # rounds timed in thread CPU time (busy machines)
+    .venv/bin/python bench/learner.py --quick --cpu-time   # rounds timed in process CPU time (busy machines)
 """
 
 from __future__ import annotations
@@ -162,7 +162,8 @@ def measure(
     """Median updates/s of each learner and its median per-round ratio to SB3, at ``threads`` torch threads.
 
     ``clock`` times each round: wall time (``time.perf_counter``), or with ``--cpu-time`` the CPU time of
-    this thread (``time.thread_time``: on a shared, oversubscribed machine it leaves out the time other
+    this process, all its threads (``time.process_time``; not this thread's alone: JAX runs sbx's steps on
+    a thread of its own; the learners run one at a time; on a shared, oversubscribed machine it leaves out the time other
     processes ran instead of this one; caches and a shared core still slow it down)."""
     torch.set_num_threads(threads)
     learners: list[Ours | SB3] = [Ours(data, seed=0), SB3(data, seed=0)]
@@ -197,7 +198,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rounds", type=int, default=None, help="alternating rounds per learner")
     parser.add_argument("--steps", type=int, default=None, help="gradient steps per round (a multiple of 5)")
     parser.add_argument("--threads", default="1", help="comma-separated torch thread counts (default 1)")
-    parser.add_argument("--cpu-time", action="store_true", help="time rounds in thread CPU time, not wall time")
+    parser.add_argument("--cpu-time", action="store_true", help="time rounds in process CPU time, not wall time")
     parser.add_argument("--plain", action="store_true", help="also our autograd reference path (sac.fast: false)")
     parser.add_argument("--cpp", action="store_true", help="also our C++ fast path (sac.fast_impl: cpp)")
     parser.add_argument("--script", action="store_true", help="also our TorchScript fast path (sac.fast_impl: script)")
@@ -215,8 +216,8 @@ def main(argv: list[str] | None = None) -> None:
 
     print(f"torch {torch.__version__}, batch {BATCH}, hidden {HIDDEN}, {rounds} rounds x {steps} steps")
     data = random_replay(seed=0)
-    clock = time.thread_time if args.cpu_time else time.perf_counter
-    print(f"rates from {'thread CPU' if args.cpu_time else 'wall'} time")
+    clock = time.process_time if args.cpu_time else time.perf_counter
+    print(f"rates from {'process CPU' if args.cpu_time else 'wall'} time")
     results = {(t, k): measure(t, rounds, steps, k, data, extra, clock) for t in threads for k in (1, 5)}
     for (t, k), result in results.items():
         line = ", ".join(f"{name} {rate:.1f}/s ({ratio:.2f}x)" for name, (rate, ratio) in result.items())
