@@ -62,6 +62,14 @@ def test_soft_q_target_by_hand() -> None:
     assert torch.allclose(y, t([1.0 + 0.9 * (2.0 - 0.1), -1.0 + 0.9 * (4.0 + 0.2)]))
 
 
+def test_soft_q_target_clamps_to_bounds_by_hand() -> None:
+    # clamp(r + gamma * (1 - terminated) * (next_q - alpha * next_log_prob), lo, hi): rows above, inside, below
+    args = dict(rewards=t([1.0, 0.0, -1.0]), terminated=t([0.0, 0.0, 1.0]), next_q=t([5.0, 0.5, 9.0]),
+                next_log_prob=t([0.0, 0.0, 0.0]), alpha=0.2, gamma=0.9)  # fmt: skip
+    assert losses.soft_q_target(**args).tolist() == pytest.approx([5.5, 0.45, -1.0])  # type: ignore[arg-type]
+    assert losses.soft_q_target(**args, bounds=(-0.5, 2.0)).tolist() == pytest.approx([2.0, 0.45, -0.5])  # type: ignore[arg-type]
+
+
 def test_soft_q_target_cuts_bootstrap_only_at_termination() -> None:
     # Three copies of one transition: plain, terminated, truncated. Truncation is not an argument at all.
     y = losses.soft_q_target(
@@ -307,24 +315,32 @@ def fast_agent(obs_dim: int, act_dim: int, cfg: SACConfig, seed: int) -> SACAgen
     return agent
 
 
+BINDING_BOUNDS = (-0.4, 0.6)
+"""``target_bounds`` that clamp a good share of ``random_batch``'s targets at both ends (rewards ~ N(0, 1)),
+but not all of them (``test_target_bounds_bind_in_every_update_path`` checks it)."""
+
+
+@pytest.mark.parametrize("bounds", [None, BINDING_BOUNDS])
 @pytest.mark.parametrize("impl", IMPLS)
 @pytest.mark.parametrize(
     ("obs_dim", "act_dim", "hidden", "autotune", "n_updates"),
     [(3, 1, [64, 64], True, 1), (3, 2, [16, 16], True, 3), (2, 4, [16, 8, 4], False, 2), (5, 1, [8], True, 5)],
 )
 def test_fast_update_equals_the_autograd_reference_update(
-    obs_dim: int, act_dim: int, hidden: list[int], autotune: bool, n_updates: int, impl: str
-) -> None:
+    obs_dim: int, act_dim: int, hidden: list[int], autotune: bool, n_updates: int, impl: str,
+    bounds: tuple[float, float] | None,
+) -> None:  # fmt: skip
     """sac.fast (hand-written gradients, flat Adam, one polyak op; each fast_impl: the TorchScript call,
     the C++ op, the eager ops) against sac.fast: false (autograd, Adam and polyak per parameter), update
     by update: every parameter, the temperature, the target critics and Adam's state agree, as do the
-    metrics; both draw the same noise."""
+    metrics; both draw the same noise. With and without ``target_bounds``."""
     n = 48
     agents = {
         fast: fast_agent(
             obs_dim,
             act_dim,
-            SACConfig(hidden=hidden, autotune_alpha=autotune, fast=fast, fast_impl=impl, lr=1e-3),  # type: ignore[arg-type]
+            SACConfig(hidden=hidden, autotune_alpha=autotune, fast=fast, fast_impl=impl, lr=1e-3,  # type: ignore[arg-type]
+                      target_bounds=bounds),  # fmt: skip
             seed=4,
         )
         for fast in (True, False)
@@ -367,6 +383,37 @@ def test_n_updates_in_one_call_equal_the_same_updates_one_by_one(impl: str) -> N
         assert torch.equal(value, _state(one_by_one)[key]), key
     with pytest.raises(ValueError, match="does not split"):
         together.update(random_batch(50), n_updates=3)
+
+
+@pytest.mark.parametrize("impl", ["reference", *IMPLS])
+def test_target_bounds_bind_in_every_update_path(impl: str) -> None:
+    """With ``target_bounds`` each path's critic loss is ``mean((Q(s, a) - clamp(y, lo, hi))^2)``, computed
+    here by hand from the unbounded target of the same parameters and noise; and the bounds bind on some
+    rows (at both ends) but not all, so the loss differs from the unbounded one: this fails if any path
+    skips the clamp (or clamps where it should not)."""
+    lo, hi = BINDING_BOUNDS
+    n, seed = 64, 2
+    batch = random_batch(n, seed=7)
+    noise = torch.randn(1, 2 * n, ACT, generator=torch.Generator().manual_seed(derive_seed(seed, "noise")))
+    fast = impl != "reference"
+
+    def agent_for(bounds: tuple[float, float] | None) -> SACAgent:
+        cfg = SACConfig(hidden=[16, 16], fast=fast, fast_impl=impl if fast else "cpp", target_bounds=bounds)  # type: ignore[arg-type]
+        return fast_agent(OBS, ACT, cfg, seed=seed)
+
+    free = agent_for(None)
+    y = free.td_target(batch, noise[0, n:])  # the unbounded target, from the reference's code
+    with torch.no_grad():
+        qf = free.qf(batch.obs, batch.actions)
+    above, below = int((y > hi).sum()), int((y < lo).sum())
+    assert above > 0 and below > 0 and above + below < n, (above, below)
+    clamped_loss = ((qf - y.clamp(lo, hi)) ** 2).mean().item()
+    free_loss = ((qf - y) ** 2).mean().item()
+    assert clamped_loss != pytest.approx(free_loss, rel=1e-3)
+    bounded = agent_for(BINDING_BOUNDS)
+    assert bounded.td_target(batch, noise[0, n:]).tolist() == pytest.approx(y.clamp(lo, hi).tolist(), abs=1e-6)
+    assert bounded.update(batch)["critic_loss"] == pytest.approx(clamped_loss, rel=1e-5)  # metrics: before the step
+    assert free.update(batch)["critic_loss"] == pytest.approx(free_loss, rel=1e-5)
 
 
 @pytest.mark.parametrize(
@@ -660,6 +707,31 @@ def test_config_defaults_and_parse_errors() -> None:
     with pytest.raises(ConfigError, match=r"compile: .*fast_impl: eager"):
         parse(SACConfig, {"compile": True})
     assert parse(SACConfig, {"compile": True, "fast_impl": "eager"}).compile
+
+
+def test_config_target_bounds() -> None:
+    assert parse(SACConfig, {}).target_bounds is None
+    assert parse(SACConfig, {}).resolved_target_bounds() == (-math.inf, math.inf)
+    cfg = parse(SACConfig, {"target_bounds": [-64, 1.0]})
+    assert cfg.target_bounds == (-64.0, 1.0) and cfg.resolved_target_bounds() == (-64.0, 1.0)
+    assert parse(SACConfig, {"target_bounds": None}).target_bounds is None
+    for bad, match in [
+        ([1.0, 1.0], r"target_bounds: needs lo < hi"),
+        ([2.0, -1.0], r"target_bounds: needs lo < hi"),
+        ([0.0, float("inf")], r"target_bounds\[1\]: expected a finite number"),
+        ([float("nan"), 0.0], r"target_bounds\[0\]: expected a finite number"),
+        ([0.0], r"target_bounds: expected 2 items"),
+        ([0.0, 1.0, 2.0], r"target_bounds: expected 2 items"),
+        ("0, 1", r"target_bounds: expected a list"),
+        ([0.0, "1"], r"target_bounds\[1\]: expected a number"),
+    ]:
+        with pytest.raises(ConfigError, match=match):
+            parse(SACConfig, {"target_bounds": bad})
+    # built directly (not parsed): validate() still names the key
+    assert any("target_bounds" in e for e in SACConfig(target_bounds=(0.0, math.nan)).validate())
+    assert any("target_bounds" in e for e in SACConfig(target_bounds=(1.0, -1.0)).validate())
+    with pytest.raises(ValueError, match="target_bounds"):
+        SACAgent(OBS, ACT, SACConfig(target_bounds=(1.0, 1.0)), seed=0)
 
 
 def test_agent_rejects_invalid_config() -> None:

@@ -192,7 +192,8 @@ class SACAgent:
         target = layers(self.qf_target)[:2]
         opt = self.optimizer
         hyper = (
-            self.cfg.gamma, self.cfg.tau, opt.lr, opt.beta1, opt.beta2, opt.eps, self.target_entropy,
+            self.cfg.gamma, self.cfg.target_bounds is not None, *self.cfg.resolved_target_bounds(),
+            self.cfg.tau, opt.lr, opt.beta1, opt.beta2, opt.eps, self.target_entropy,
             float(LOG_STD_MIN), float(LOG_STD_MAX), self.cfg.autotune_alpha, opt.fused,
         )  # fmt: skip
         if self.cfg.fast_impl == "cpp":
@@ -260,7 +261,9 @@ class SACAgent:
         pi, log_prob = pi_both[:n], log_prob_both[:n]
         next_q = self.qf_target(next_obs, pi_both[n:]).amin(0)
         # Bootstrap unless terminated; truncation still bootstraps (see losses.soft_q_target).
-        target = losses.soft_q_target(rewards, terminated, next_q, log_prob_both[n:], alpha, self.cfg.gamma)
+        target = losses.soft_q_target(
+            rewards, terminated, next_q, log_prob_both[n:], alpha, self.cfg.gamma, self.cfg.target_bounds
+        )
         # Both critic passes at once: rows [:n] at (s, a) for the critic loss, rows [n:] at (s, pi(s))
         # for the actor loss and the value target.
         q_both, q_saved = self.qf.q_saving(torch.cat([obs, obs]), torch.cat([actions, pi]))
@@ -312,7 +315,9 @@ class SACAgent:
             alpha = self.log_alpha.exp()
             next_pi, next_log_prob = self.actor.sample(batch.next_obs, noise)
             next_q = self.qf_target(batch.next_obs, next_pi).amin(0)
-            return losses.soft_q_target(batch.rewards, batch.terminated, next_q, next_log_prob, alpha, self.cfg.gamma)
+            return losses.soft_q_target(
+                batch.rewards, batch.terminated, next_q, next_log_prob, alpha, self.cfg.gamma, self.cfg.target_bounds
+            )
 
     def losses(self, batch: Batch, noise: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The losses of one update and its metrics, as 0-d tensors in :data:`METRIC_NAMES` order.

@@ -118,9 +118,24 @@ class SACConfig:
     device: str = "cpu"
     """Torch device of the learner ("cpu", "cuda", "cuda:1"). Replay storage stays in host memory."""
 
+    target_bounds: tuple[float, float] | None = None
+    """*Extension* (the paper: none; off by default). ``[lo, hi]`` clamps the critics' soft Bellman target
+    ``y = r + gamma (1 - terminated) (min_k Q'_k(s', a') - alpha log pi(a'|s'))`` to ``[lo, hi]`` before the
+    TD error, in every update path (the autograd reference and ``fast_impl`` eager, script and cpp). ``y``
+    is a constant for the gradient, so only the target changes. Meant for tasks whose returns are known to
+    lie in a range (``arl/Disentangle-v0``: ``[-64, 1]``), where bootstrapping from actions outside the
+    data (demonstrations with a high update-to-data ratio) can drive Q far outside it; see
+    ``docs/algorithm.md``. ``lo < hi``, both finite; null: no clamp."""
+
     demonstrations: DemonstrationsConfig | None = None
     """*Extension* (the paper: none). Demonstrations in every minibatch (:class:`DemonstrationsConfig`);
     the protagonist's only (the run config refuses them for the adversary)."""
+
+    def resolved_target_bounds(self) -> tuple[float, float]:
+        """``target_bounds`` as two floats; ``(-inf, inf)`` (no clamp) where it is null."""
+        if self.target_bounds is None:
+            return -math.inf, math.inf
+        return float(self.target_bounds[0]), float(self.target_bounds[1])
 
     def resolved_target_entropy(self, act_dim: int) -> float:
         """``target_entropy`` with None replaced by ``-act_dim``."""
@@ -156,6 +171,14 @@ class SACConfig:
             errors.append(f"fast_impl: must be 'cpp', 'script' or 'eager', got {self.fast_impl!r}")
         if self.compile and self.fast_impl != "eager":
             errors.append("compile: true compiles the eager fast path: it needs fast_impl: eager")
+        if self.target_bounds is not None:
+            bounds = tuple(self.target_bounds)
+            if len(bounds) != 2 or not all(
+                isinstance(b, (int, float)) and not isinstance(b, bool) and math.isfinite(b) for b in bounds
+            ):
+                errors.append(f"target_bounds: must be [lo, hi] of two finite numbers or null, got {bounds!r}")
+            elif not bounds[0] < bounds[1]:
+                errors.append(f"target_bounds: needs lo < hi, got [{bounds[0]}, {bounds[1]}]")
         if self.demonstrations is not None and self.batch_size < 2:
             errors.append("demonstrations: need batch_size >= 2 (a minibatch shares demonstrations and replay)")
         if not (self.device == "cpu" or self.device == "cuda" or self.device.startswith("cuda:")):

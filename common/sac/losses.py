@@ -23,8 +23,12 @@ def soft_q_target(
     next_log_prob: torch.Tensor,
     alpha: torch.Tensor | float,
     gamma: float,
+    bounds: tuple[float, float] | None = None,
 ) -> torch.Tensor:
     """Soft Bellman target ``y = r + gamma * (1 - terminated) * (next_q - alpha * log pi(a'|s'))``.
+
+    With ``bounds = (lo, hi)`` (``SACConfig.target_bounds``, an extension; None: none) the target is
+    ``clamp(y, lo, hi)``.
 
     ``next_q`` is ``min(qf1_target, qf2_target)(s', a')`` with ``a' ~ pi(.|s')``. Call under
     ``torch.no_grad()``.
@@ -36,7 +40,10 @@ def soft_q_target(
     not the observation after an automatic reset.)
     """
     next_v = next_q - alpha * next_log_prob
-    return torch.addcmul(rewards, 1.0 - terminated, next_v, value=gamma)  # r + gamma * (1 - term) * next_v
+    target = torch.addcmul(rewards, 1.0 - terminated, next_v, value=gamma)  # r + gamma * (1 - term) * next_v
+    if bounds is not None:
+        target = target.clamp_(bounds[0], bounds[1])
+    return target
 
 
 def critic_loss(qf: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

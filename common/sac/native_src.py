@@ -295,7 +295,7 @@ struct CpuArgs {
 
 // The CPU path of sac_steps (same arguments); returns an undefined tensor where it does not apply.
 Tensor cpu_steps(const CpuArgs& a, at::TensorList state, at::TensorList batch, int64_t k, double gamma,
-                 double tau, double lr, double beta1, double beta2, double eps, double target_entropy,
+                 bool bound_target, double target_lo, double target_hi, double tau, double lr, double beta1, double beta2, double eps, double target_entropy,
                  double log_std_min, double log_std_max, bool autotune) {
   const Tensor &obs = batch[0], &actions = batch[1], &rewards = batch[2], &next_obs = batch[3];
   const Tensor &terminated = batch[4], &noise = batch[5];
@@ -363,6 +363,7 @@ Tensor cpu_steps(const CpuArgs& a, at::TensorList state, at::TensorList batch, i
   const float min_grad = static_cast<float>(-1.0 / static_cast<double>(n));
   const float v_scale = static_cast<float>(2.0 / static_cast<double>(n));
   const float gamma_f = static_cast<float>(gamma);
+  const float lo_f = static_cast<float>(target_lo), hi_f = static_cast<float>(target_hi);
   Tensor metrics;
   for (int64_t i = 0; i < k; ++i) {
     const float log_alpha_f = *log_alpha, alpha = std::exp(log_alpha_f);
@@ -419,7 +420,8 @@ Tensor cpu_steps(const CpuArgs& a, at::TensorList state, at::TensorList batch, i
         for (int64_t c = 1; c < nc; ++c) next_q = std::min(next_q, t_out[c * n + r]);
         const float next_v = next_q + -1.0f * alpha * log_prob[n + r];
         const float discount = (1.0f - term_p[(row0 + r) * term_s]) * gamma_f;
-        const float tgt = rew_p[(row0 + r) * rew_s] + discount * next_v;
+        float tgt = rew_p[(row0 + r) * rew_s] + discount * next_v;
+        if (bound_target) tgt = std::min(std::max(tgt, lo_f), hi_f);  // clamp(y, lo, hi) as at::clamp
         for (int64_t c = 0; c < nc; ++c) {
           const float qc = q[c * 2 * n + r], td = qc - tgt;
           grad_q[c * 2 * n + r] = td * td_scale;
@@ -493,9 +495,9 @@ Tensor cpu_steps(const CpuArgs& a, at::TensorList state, at::TensorList batch, i
 // noise.
 Tensor sac_steps(at::TensorList nets, int64_t actor_layers, int64_t qf_layers, int64_t vf_layers,
                  at::TensorList grads, at::TensorList state, at::TensorList batch, int64_t n_updates,
-                 double gamma, double tau, double lr, double beta1, double beta2, double eps,
-                 double target_entropy, double log_std_min, double log_std_max, bool autotune, bool fused_adam,
-                 bool generic) {
+                 double gamma, bool bound_target, double target_lo, double target_hi, double tau, double lr,
+                 double beta1, double beta2, double eps, double target_entropy, double log_std_min,
+                 double log_std_max, bool autotune, bool fused_adam, bool generic) {
   const int64_t la = actor_layers, lq = qf_layers, lv = vf_layers;
   const Tensor* actor_w = &nets[0];
   const Tensor* actor_b = actor_w + la;
@@ -519,8 +521,8 @@ Tensor sac_steps(at::TensorList nets, int64_t actor_layers, int64_t qf_layers, i
   if (!generic) {  // the CPU path where it applies
     const CpuArgs args{actor_w, actor_b, qf_w, qf_b, target_w, target_b, vf_w, vf_b,
                        actor_gw, actor_gb, qf_gw, qf_gb, vf_gw, vf_gb, la, lq, lv};
-    Tensor out = cpu_steps(args, state, batch, n_updates, gamma, tau, lr, beta1, beta2, eps, target_entropy,
-                           log_std_min, log_std_max, autotune);
+    Tensor out = cpu_steps(args, state, batch, n_updates, gamma, bound_target, target_lo, target_hi, tau, lr,
+                           beta1, beta2, eps, target_entropy, log_std_min, log_std_max, autotune);
     if (out.defined()) return out;
   }
   const Tensor &obs = batch[0], &actions = batch[1], &rewards = batch[2], &next_obs = batch[3];
@@ -573,6 +575,7 @@ Tensor sac_steps(at::TensorList nets, int64_t actor_layers, int64_t qf_layers, i
     Tensor t_out = forward(t_in.expand({n_critics, n, dim}), target_w, target_b, lq, true).back();
     Tensor next_v = at::addcmul(std::get<0>(t_out.min(0)).squeeze(-1), alpha, log_prob_both.narrow(0, n, n), -1.0);
     Tensor target = at::addcmul(rewards_k.select(0, i), discount.select(0, i), next_v);
+    if (bound_target) target.clamp_(target_lo, target_hi);  // SACConfig.target_bounds: clamp(y, lo, hi)
     // Both critic passes at once: rows [:n] at (s, a), rows [n:] at (s, pi(s)).
     Tensor c_in = critic_in.select(0, i);
     c_in.narrow(0, n, n).narrow(1, obs_dim, act_dim).copy_(action.narrow(0, 0, n));

@@ -121,6 +121,9 @@ def sac_steps(
     noise: Tensor,
     n_updates: int,
     gamma: float,
+    bound_target: bool,
+    target_lo: float,
+    target_hi: float,
     tau: float,
     lr: float,
     beta1: float,
@@ -141,7 +144,8 @@ def sac_steps(
     (``target_*``: views of ``flat_target``) and ``flat_qf`` (the critics' slice of ``flat_param``) are
     :class:`~common.sac.agent.SACAgent`'s own buffers. Step ``i`` uses batch rows ``[i n, (i + 1) n)`` and
     ``noise[i]`` (``(2n, act_dim)``: rows ``[:n]`` sample ``a ~ pi(.|s)``, rows ``[n:]`` ``a' ~ pi(.|s')``).
-    ``log_std_min``, ``log_std_max``: the actor's log-std clip. Returns the metrics of the last step
+    ``log_std_min``, ``log_std_max``: the actor's log-std clip. With ``bound_target`` the target is
+    clamped to ``[target_lo, target_hi]`` (``SACConfig.target_bounds``). Returns the metrics of the last step
     (``METRIC_NAMES`` order), from before that step.
     """
     rows = obs.size(0)
@@ -194,6 +198,8 @@ def sac_steps(
         t_out = _forward(target_in[i].expand(n_critics, n, dim), target_w, target_b, True)[-1]
         next_v = torch.addcmul(t_out.amin(0).squeeze(-1), alpha, log_prob_both[n:], value=-1.0)
         target = torch.addcmul(rewards_k[i], discount[i], next_v)
+        if bound_target:  # SACConfig.target_bounds: clamp(y, lo, hi)
+            target = target.clamp_(target_lo, target_hi)
         # Both critic passes at once: rows [:n] at (s, a), rows [n:] at (s, pi(s)).
         critic_in[i, n:, obs_dim:].copy_(action[:n])
         x_q = critic_in[i].expand(n_critics, 2 * n, dim)
