@@ -335,16 +335,8 @@ def test_fast_update_equals_the_autograd_reference_update(
     by update: every parameter, the temperature, the target critics and Adam's state agree, as do the
     metrics; both draw the same noise. With and without ``target_bounds``."""
     n = 48
-    agents = {
-        fast: fast_agent(
-            obs_dim,
-            act_dim,
-            SACConfig(hidden=hidden, autotune_alpha=autotune, fast=fast, fast_impl=impl, lr=1e-3,  # type: ignore[arg-type]
-                      target_bounds=bounds),  # fmt: skip
-            seed=4,
-        )
-        for fast in (True, False)
-    }
+    cfg = SACConfig(hidden=hidden, autotune_alpha=autotune, fast_impl=impl, lr=1e-3, target_bounds=bounds)  # type: ignore[arg-type]
+    agents = {fast: fast_agent(obs_dim, act_dim, replace(cfg, fast=fast), seed=4) for fast in (True, False)}
     for agent in agents.values():  # some log-std samples on each clip of [LOG_STD_MIN, LOG_STD_MAX]
         with torch.no_grad():
             agent.actor.biases[-1][act_dim:] = torch.linspace(-25.0, 5.0, act_dim) if act_dim > 1 else 3.0

@@ -295,8 +295,9 @@ struct CpuArgs {
 
 // The CPU path of sac_steps (same arguments); returns an undefined tensor where it does not apply.
 Tensor cpu_steps(const CpuArgs& a, at::TensorList state, at::TensorList batch, int64_t k, double gamma,
-                 bool bound_target, double target_lo, double target_hi, double tau, double lr, double beta1, double beta2, double eps, double target_entropy,
-                 double log_std_min, double log_std_max, bool autotune) {
+                 bool bound_target, double target_lo, double target_hi, double tau, double lr, double beta1,
+                 double beta2, double eps, double target_entropy, double log_std_min, double log_std_max,
+                 bool autotune) {
   const Tensor &obs = batch[0], &actions = batch[1], &rewards = batch[2], &next_obs = batch[3];
   const Tensor &terminated = batch[4], &noise = batch[5];
   if (sgemm_ == nullptr) return {};
