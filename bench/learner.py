@@ -163,8 +163,8 @@ def measure(
 
     ``clock`` times each round: wall time (``time.perf_counter``), or with ``--cpu-time`` the CPU time of
     this process, all its threads (``time.process_time``; not this thread's alone: JAX runs sbx's steps on
-    a thread of its own; the learners run one at a time; on a shared, oversubscribed machine it leaves out the time other
-    processes ran instead of this one; caches and a shared core still slow it down)."""
+    a thread of its own; the learners run one at a time). On a shared, oversubscribed machine it leaves
+    out the time other processes ran instead of this one; caches and a shared core still slow it down."""
     torch.set_num_threads(threads)
     learners: list[Ours | SB3] = [Ours(data, seed=0), SB3(data, seed=0)]
     if "plain" in extra:

@@ -92,9 +92,19 @@ def test_a_set_is_run_reported_and_resumed(tmp_path: Path) -> None:
     changed = yaml.safe_load(saved.read_text())
     changed["protagonist"]["lr"] = 0.1
     saved.write_text(yaml.safe_dump(changed))
+    # a run saved before a setting existed (the key absent, the default now) is finished; one whose saved
+    # config today's schema refuses (a key it does not know) is run again
+    older = dirs["rooms", "SAC", 1] / "config.yaml"
+    old_cfg = yaml.safe_load(older.read_text())
+    del old_cfg["protagonist"]["target_bounds"], old_cfg["protagonist"]["fast_impl"]
+    older.write_text(yaml.safe_dump(old_cfg))
+    unknown = dirs["corridor", "ASAC10", 0] / "config.yaml"
+    unknown_cfg = yaml.safe_load(unknown.read_text())
+    unknown_cfg["protagonist"]["no_such_setting"] = 1
+    unknown.write_text(yaml.safe_dump(unknown_cfg))
     third = reproduce(*args)
-    assert "8/8 runs finished (6 before)" in third.stdout
-    rerun = {("corridor", "SAC", 1), ("rooms", "ASAC10", 0)}
+    assert "8/8 runs finished (5 before)" in third.stdout
+    rerun = {("corridor", "SAC", 1), ("rooms", "ASAC10", 0), ("corridor", "ASAC10", 0)}
     for k, d in dirs.items():
         assert ((d / "results.json").stat().st_mtime_ns != stamps[k]) == (k in rerun), k
     assert yaml.safe_load(saved.read_text())["protagonist"]["lr"] == 3.0e-4

@@ -40,7 +40,7 @@ import numpy as np
 import yaml
 
 from common.checkpoint_set import latest_set
-from common.config import to_dict
+from common.config import ConfigError, to_dict
 
 ROOT = Path(__file__).resolve().parents[2]
 """The repository: the tables' configs are its ``configs/`` (so ``arl reproduce`` runs from any directory)."""
@@ -198,22 +198,33 @@ def _config_without_service(data: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in data.items() if k != "service"}
 
 
-def wanted_config(run: Planned) -> dict[str, Any]:
-    """The resolved config (the ``service`` section aside) this run would have, as its YAML reads back."""
+def _resolved(path: Path, overrides: list[str] | tuple[str, ...] = ()) -> dict[str, Any]:
+    """A config file with its overrides, resolved by today's schema (the ``service`` section aside), as its
+    YAML reads back."""
     from common.service_config import load_service_config
 
     return _config_without_service(yaml.safe_load(yaml.safe_dump(to_dict(
-        load_service_config(ROOT / run.method.config, run.overrides)), sort_keys=False)))
+        load_service_config(path, overrides)), sort_keys=False)))
+
+
+def wanted_config(run: Planned) -> dict[str, Any]:
+    """The resolved config (the ``service`` section aside) this run would have."""
+    return _resolved(ROOT / run.method.config, run.overrides)
 
 
 def finished(run: Planned) -> bool:
-    """Its summary exists and its saved config is the one it would run now."""
+    """Its summary exists and its saved config, resolved by today's schema, is the one it would run now (a
+    setting added since, at its default, leaves a finished run finished; a saved config today's schema
+    refuses, e.g. one with a key since removed, is not)."""
     saved = run.directory / "config.yaml"
     if not run.summary_file.is_file() or not saved.is_file():
         return False
     if run.trials and not (run.directory / "trials.json").is_file():
         return False
-    return _config_without_service(yaml.safe_load(saved.read_text()) or {}) == wanted_config(run)
+    try:
+        return _resolved(saved) == wanted_config(run)
+    except ConfigError:
+        return False
 
 
 def execute(run: Planned) -> float:
