@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from common.arl.reproduce import MAZE_METHODS, PAPER_MAZE, TRIALS
+from common.arl.reproduce import MAZE_METHODS, PAPER_DISENTANGLE, PAPER_MAZE, TRIALS
 
 ROOT = Path(__file__).resolve().parents[1]
 NO_UPDATES = ["protagonist.learning_starts=1000000", "adversary.learning_starts=1000000"]
@@ -192,5 +192,7 @@ def test_the_disentangling_table_end_to_end_through_arl_run(tmp_path: Path) -> N
         assert yaml.safe_load((run / "config.yaml").read_text())["arl"]["adversary_horizon"] == horizon
         row = _row(report, name)
         assert row[1] == str(horizon) and row[3] == "40"
+        paper = PAPER_DISENTANGLE.get(name)
+        assert row[8] == (" / ".join(f"{v:.3f}" for v in paper) if paper else "–")
     assert (out / "disentangle-success.png").is_file()
     assert "10,000 episodes x 5 updates" in report

@@ -63,18 +63,19 @@ DISENTANGLE_BUDGET: dict[str, float] = {"episodes": 2_000, "updates_per_step": 5
 ``demonstrations``: the share of every protagonist minibatch drawn from the planner's escapes of the 4
 training starts (``protagonist.demonstrations.fraction``, an extension: docs/algorithm.md; never the test
 starts'). Why (docs/results.md, *Disentangling at CPU scale*, measured 2026-12-15 with
-``bench/disentangle_probe.py``, 3 seeds each): at 5,000 episodes x 1 update per step and at 2,000 x 1,
-with or without demonstrations, SAC's success stays at 0-2 %; with demonstrations at 5 updates per step,
-2,000 episodes give SAC and ASAC10 (H_A = 1) nonzero training and test success (unstable across seeds:
-eq. (6) rewards standing still over escaping, see there).
+``bench/disentangle_probe.py``): at 5,000 episodes x 1 update per step and at 2,000 x 1, with or without
+demonstrations, SAC's success stays at 0-2 %; with demonstrations at 5 updates per step, 2,000 episodes
+give SAC and ASAC10 nonzero training and test success (measured first under the old action cost, then
+with the settled one; unstable across seeds: the critic overestimates, see there).
 
-Cost, measured the same day on the 2-core machine with ``arl train``'s wiring, 2 runs at a time beside
-other jobs (load average 5-11): a SAC run at this budget took 580, 652 and 1,908 s (seeds 0-2; its
-episodes grow to 30-50 steps once it learns to move; the slowest ran at load 9-11), an ASAC10 H_A = 1 run
-193, 699 and 698 s. 8 runs (4 methods x 2 seeds, one at a time; H_A = 5 and 10 taken to cost what H_A = 1
-does) are then about 1.5 hours plus the trials (about a minute a run): within the 2 hours unless the
-machine is as loaded as it was; not measured as a whole set. Each run's resolved
-``config.yaml`` holds the budget."""
+Cost, measured 2026-12-15 with the settled action cost, ``arl reproduce disentangle --train --jobs 2
+--seeds 0 1 2 3 4`` on the 2-core machine beside other jobs (load average 3-5.8): a run took 44-788 s
+(SAC 187-788, its episodes growing as it learns to survive), the 20 runs 42 min, trials included. Each
+run's resolved ``config.yaml`` holds the budget."""
+
+PAPER_DISENTANGLE = {"SAC": (0.905, 0.170), "ASAC10-H1": (0.881, 0.397), "ASAC10-H5": (0.800, 0.226)}
+"""The paper's simulated disentangling table: success on the training set and on the test set (10 runs,
+10,000 episodes each; it ran ASAC10 with ``H_A`` = 1, 5 and 20, not 10)."""
 
 DISENTANGLE_SEEDS = (0, 1)
 TRIALS = 25
