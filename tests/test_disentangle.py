@@ -24,6 +24,7 @@ from common.envs.disentangle import (
     S_SHAPE,
     STARTS_FILE,
     Disentangle,
+    clear_distance,
     quat_matrix,
 )
 from common.envs.disentangle_starts import (
@@ -522,3 +523,22 @@ def test_pybullet_time_is_counted(never_done: Disentangle):
         checks += e.step(np.full(N_JOINTS, 0.5))[4]["checks"]
     assert e.collision_checks == checks >= 5
     assert e.pybullet_seconds > 0.0
+
+
+def test_clear_distance_is_where_s_and_o_can_no_longer_touch(env: Disentangle):
+    """Every start is entangled (closer than the clear distance), every stored way out passes it, and at
+    every step the S-O surface gap pybullet measures is at least the centre distance minus the clear
+    distance (the bound that makes "beyond it they cannot touch" true; a clear distance too small fails it)."""
+    clear = clear_distance()
+    assert 0.19 < clear < 0.21
+    for group in ("train", "test"):
+        for record in DATA[group]:
+            _, info = env.reset(options={"start": np.array(record["q"])})
+            assert info["distance"] < clear
+            slack = []
+            for a in record["escape"]["actions"]:
+                _, _, _, _, info = env.step(np.array(a))
+                near = p.getClosestPoints(env.robot, env.o_body, 1.0, linkIndexA=LINK_S, physicsClientId=env._client)
+                slack.append(min(c[8] for c in near) - (info["distance"] - clear))
+            assert info["distance"] > clear
+            assert min(slack) > -1e-3, (group, min(slack))

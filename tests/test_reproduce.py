@@ -193,6 +193,9 @@ def test_the_disentangling_table_end_to_end_through_arl_run(tmp_path: Path) -> N
         row = _row(report, name)
         assert row[1] == str(horizon) and row[3] == "40"
         paper = PAPER_DISENTANGLE.get(name)
-        assert row[8] == (" / ".join(f"{v:.3f}" for v in paper) if paper else "–")
+        assert row[9] == (" / ".join(f"{v:.3f}" for v in paper) if paper else "–")
+        for kind in ("test", "train"):  # a trial that succeeded has cleared the O on its way
+            assert all(t["successes"] <= t["cleared"] <= TRIALS for t in trials[kind])
+        assert trials["clear_distance"] == pytest.approx(0.2024, abs=1e-4)
     assert (out / "disentangle-success.png").is_file()
     assert "10,000 episodes x 5 updates" in report

@@ -481,27 +481,32 @@ def _disentangle_report(out: Path, spec: Any, done: list[Any], mean_se: Any) -> 
              "*Train*: success over the last 100 training episodes of the protagonist's phases (starts "
              f"drawn from the 4 training starts, moved by the adversary's H_A steps). *Test*: {TRIALS} trials "
              "of the trained protagonist's stochastic policy from each of the 4 test starts (a deterministic "
-             "policy from a fixed start would repeat one episode). *Paper*: its simulated table, training "
+             "policy from a fixed start would repeat one episode); *cleared the O*: the share of those trials "
+             "whose S got farther from the O than the two can touch (disentangled, whether or not it reached "
+             "0.5 m within the horizon). *Paper*: its simulated table, training "
              "/ test success (10,000 episodes, 10 runs).", "",
              "| method | H_A | K_A = K_P | episodes | train success (last 100) | test success (4 x 25) "
-             "| per seed (test) | wall time per run (s) | paper (train / test) |",
-             "|---|---:|---:|---:|---|---|---|---|---|"]
+             "| per seed (test) | test: cleared the O | wall time per run (s) | paper (train / test) |",
+             "|---|---:|---:|---:|---|---|---|---|---|---|"]
     series: dict[str, tuple[list[float], list[float]]] = {}
     groups = [f"train {k}" for k in range(4)] + [f"test {k}" for k in range(4)]
     for name in spec.methods:
         mine = [r for r in done if r.method.name == name]
         if not mine:
-            lines.append(f"| {name} | | | | not run yet | | | | |")
+            lines.append(f"| {name} | | | | not run yet | | | | | |")
             continue
         cfg = yaml.safe_load((mine[0].directory / "config.yaml").read_text())
         trials = [json.loads((r.directory / "trials.json").read_text()) for r in mine]
         test = [float(np.mean([t["success_rate"] for t in tr["test"]])) for tr in trials]
+        cleared = [float(np.mean([t["cleared_rate"] for t in tr["test"]])) if "cleared_rate" in tr["test"][0]
+                   else float("nan") for tr in trials]  # trials.json from before the instrument: none
         walls = [_wall(r) for r in mine]
         paper = " / ".join(f"{v:.3f}" for v in PAPER_DISENTANGLE[name]) if name in PAPER_DISENTANGLE else "–"
         lines.append(f"| {name} | {cfg['arl']['adversary_horizon']} | {mine[0].shape['K_A'] or '—'} "
                      f"| {mine[0].shape['episodes']} "
                      f"| {_fmt(*mean_se([_training_success(r.directory) for r in mine]))} "
                      f"| {_fmt(*mean_se(test))} | {', '.join(f'{v:.2f}' for v in test)} "
+                     f"| {_fmt(*mean_se(cleared)) if all(c == c for c in cleared) else '–'} "
                      f"| {min(walls):.0f}–{max(walls):.0f} | {paper} |")
         per_start = np.array([[t["success_rate"] for t in tr["train"]] + [t["success_rate"] for t in tr["test"]]
                               for tr in trials])

@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import yaml
 
@@ -261,8 +262,12 @@ def execute(run: Planned) -> float:
 
 def trials(run_dir: Path, n: int = TRIALS) -> dict[str, Any]:
     """``n`` episodes of the trained protagonist's stochastic policy from each test and training start
-    (a deterministic policy from a fixed start would repeat one episode); written to ``trials.json``."""
+    (a deterministic policy from a fixed start would repeat one episode); written to ``trials.json``: per
+    start the successes (S 0.5 m from O) and the episodes that *cleared* the O (the S got farther than
+    :func:`~common.envs.disentangle.clear_distance`, where the two cannot touch: disentangled, whether or
+    not it then got to 0.5 m within the horizon)."""
     from common.arl.episode import run_episode
+    from common.envs.disentangle import clear_distance
     from common.envs.factory import make_env
     from common.sac.agent import SACAgent, set_torch_threads
     from common.service_config import load_service_config
@@ -279,17 +284,41 @@ def trials(run_dir: Path, n: int = TRIALS) -> dict[str, Any]:
             raise ValueError(f"{run_dir}: no protagonist checkpoint to run the trials with")
         agent.load_checkpoint(found.file("agent.npz"))
         starts = {"test": env.get_wrapper_attr("eval_starts")(), "train": env.get_wrapper_attr("train_starts")()}
-        out: dict[str, Any] = {"trials": n, "policy": "stochastic"}
+        clear = clear_distance()
+        out: dict[str, Any] = {"trials": n, "policy": "stochastic", "clear_distance": round(clear, 4)}
+        farthest = _Farthest(env)
         for kind, points in starts.items():
             out[kind] = []
             for k, start in enumerate(points):
-                wins = sum(run_episode(env, lambda o: agent.act(o, deterministic=False), start=start,
-                                       seed=1000 * k + t).success for t in range(n))
-                out[kind].append({"start": k, "successes": int(wins), "success_rate": wins / n})
+                wins = cleared = 0
+                for t in range(n):
+                    wins += run_episode(farthest, lambda o: agent.act(o, deterministic=False), start=start,
+                                        seed=1000 * k + t).success
+                    cleared += farthest.distance > clear
+                out[kind].append({"start": k, "successes": int(wins), "success_rate": wins / n,
+                                  "cleared": int(cleared), "cleared_rate": cleared / n})
     finally:
         env.close()
     (run_dir / "trials.json").write_text(json.dumps(out, indent=1))
     return out
+
+
+class _Farthest(gym.Wrapper):
+    """The largest ``info["distance"]`` of the episode under way (from its reset on)."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.distance = 0.0
+
+    def reset(self, **kwargs: Any) -> Any:
+        obs, info = self.env.reset(**kwargs)
+        self.distance = float(info.get("distance", 0.0))
+        return obs, info
+
+    def step(self, action: Any) -> Any:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.distance = max(self.distance, float(info.get("distance", 0.0)))
+        return obs, reward, terminated, truncated, info
 
 
 def reproduce(table: str, out: str | Path, seeds: list[int] | None = None, episodes: int | None = None,

@@ -672,6 +672,17 @@ def o_centre_line() -> np.ndarray:
     return np.array([[cx + u, cy, cz + v] for u, v in pts])
 
 
+def clear_distance() -> float:
+    """The centre distance (``info["distance"]``, S centroid to O centre) beyond which S and O cannot touch:
+    the S's farthest surface point from its centroid plus the O's from its centre (0.202 m). An episode
+    whose S got farther than this has disentangled the two, whether or not it went on to the 0.5 m of a
+    success."""
+    s = S_SHAPE.centre_line()
+    o = o_centre_line()
+    return float(np.linalg.norm(s - S_SHAPE.centroid(), axis=1).max() + S_SHAPE.tube_radius
+                 + np.linalg.norm(o - np.array(O_CENTRE), axis=1).max() + O_TUBE_RADIUS)
+
+
 def _capsule_xml(a: np.ndarray, b: np.ndarray, radius: float, kind: str, material: str = "") -> str:
     d = b - a
     length = float(np.linalg.norm(d))
