@@ -42,9 +42,12 @@ subscribers, by contrast, keep running when their object is dropped, until the s
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
+import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any, Final, Literal
 
@@ -177,6 +180,21 @@ def open_session(cfg: ZenohConfig) -> zenoh.Session:
     except zenoh.ZError as exc:
         where = ", ".join(cfg.connect) if cfg.mode == "client" else ", ".join(cfg.listen or [])
         raise ZenohSetupError(f"cannot open a Zenoh {cfg.mode} session ({where}): {exc}") from exc
+
+
+@contextlib.contextmanager
+def session_scope(cfg: ZenohConfig) -> Iterator[zenoh.Session]:
+    """:func:`open_session` for a ``with`` block whose close tolerates Zenoh's close timeout ("close
+    operation timed out", seen under a hostile flood after an actor had finished its work): the block's
+    work is done by then, so it is one line on stderr, not a traceback and a failed exit."""
+    session = open_session(cfg)
+    try:
+        yield session
+    finally:
+        try:
+            session.close()
+        except zenoh.ZError as exc:
+            print(f"zenoh: closing the session: {exc}", file=sys.stderr, flush=True)
 
 
 def loopback_router_config(port: int, **changes: Any) -> ZenohConfig:

@@ -26,7 +26,7 @@ from common.messages import DropCounter, PhaseAnnouncement, TransitionBatch, Wei
 from common.roles import ADVERSARY, PROTAGONIST, learner_service
 from common.sac.agent import set_torch_threads
 from common.service_config import run_shape
-from common.zenoh_session import open_session
+from common.zenoh_session import session_scope
 from services.guard import PhaseGate
 from services.learner_core import LearnerCore, Turn, load_set, save_set
 from services.runtime import ServiceArgs, env_dims, log, stop_event
@@ -42,7 +42,7 @@ def run(args: ServiceArgs, role: str) -> int:
     keys, svc, service, pid = node.keys, node.svc, node.service, node.pid
     if (insecure := svc.security_line()) is not None:
         node.say(insecure)
-    with open_session(svc.zenoh_client(args.connect, service)) as session:
+    with session_scope(svc.zenoh_client(args.connect, service)) as session:
         node.session, block = session, zenoh.CongestionControl.BLOCK
         session.declare_subscriber(keys.transitions_sub(role), node.on_transitions)
         session.declare_subscriber(keys.phase, node.on_phase)

@@ -53,7 +53,7 @@ from common.messages import (
 )
 from common.roles import learner_service, learners_for
 from common.service_config import run_shape
-from common.zenoh_session import open_session
+from common.zenoh_session import session_scope
 from services.actor.jobs import Jobs, NeedIds, Started, Wait
 from services.actor.retain import Retain
 from services.actor.worker import (
@@ -126,7 +126,7 @@ def run(args: ServiceArgs) -> int:
     # A worker thread holds the GIL between steps: Zenoh's callbacks (weights, phase, status queries) get
     # it within this long (Python's default is 5 ms, two such waits a weight version's propagation).
     sys.setswitchinterval(0.0005)
-    with open_session(node.svc.zenoh_client(args.connect, node.principal)) as session:
+    with session_scope(node.svc.zenoh_client(args.connect, node.principal)) as session:
         node.connect(session)
         tokens = node.join()
         node.start_workers()

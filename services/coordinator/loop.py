@@ -43,7 +43,7 @@ from common.keys import RunKeys
 from common.messages import ACTOR_KINDS, DropCounter, EpisodeReport, Status, Tickets, Weights, decode_or_drop, encode
 from common.sac.numpy_policy import NumpyValue
 from common.service_config import ServiceRunConfig, run_shape
-from common.zenoh_session import open_session
+from common.zenoh_session import session_scope
 from services.coordinator.board import Board
 from services.coordinator.evaluation import Evaluation
 from services.coordinator.state import SERVICE, CoordinatorState, Decisions, HardwareEval, Totals
@@ -68,7 +68,7 @@ def run(args: ServiceArgs) -> int:
     keys, svc = node.keys, node.svc
     if (insecure := svc.security_line()) is not None:
         node.say(insecure)
-    with open_session(svc.zenoh_client(args.connect, SERVICE)) as session:
+    with session_scope(svc.zenoh_client(args.connect, SERVICE)) as session:
         session.declare_subscriber(keys.episodes_sub(), node.on_report)
         for name in node.core.learners:
             session.declare_subscriber(keys.status_sub(name), node.on_learner_status)
