@@ -199,6 +199,11 @@ class SeqSeen:
         """Seqs not (yet) seen below the newest one seen, over all streams: lost in transit, or still to come."""
         return self._holes
 
+    def open_holes(self) -> bool:
+        """Whether an actor's newest stream has a seq not (yet) seen below its newest one: a batch lost in
+        transit that its actor, still running, may send again (an older stream's actor is gone)."""
+        return any(self._gaps.get(stream) for stream in list(self._newest.items()))
+
     def watermarks(self) -> dict[str, int]:
         """Per actor, in its newest stream, the highest seq with every seq of the stream up to it seen
         (one below the stream's first seq when not even that one was)."""

@@ -26,7 +26,8 @@ What it decides (docs/service.md):
    ``durable`` is what the newest set holds (per actor, the last batch seq with every one before it), what
    actors' retain buffers trim against and resend above (services/actor/retain.py).
 5. **Done** when the phase clock says ``done``, nothing is owed, nothing is queued, and no transition came
-   for :data:`DRAIN_S`.
+   for :data:`DRAIN_S` -- or, while an actor's stream has a hole (a batch lost in transit, which the actor
+   sends again ``service.resend_after_s`` after it sent it), for :meth:`LearnerCore.drain_s`.
 """
 
 from __future__ import annotations
@@ -268,8 +269,20 @@ class LearnerCore:
             self.rates = {"updates": self._update_rate(now, c.updates), "ingest": self._ingest_rate(now, c.ingested)}
             turn.status = True
         turn.finished = (phase is not None and phase.phase == DONE and self.idle() and queued == 0
-                         and now - self.last_ingest > DRAIN_S and now - self.started_at > RESTARTED_DRAIN_S)
+                         and now - self.last_ingest > self.drain_s() and now - self.started_at > RESTARTED_DRAIN_S)
         return turn
+
+    def drain_s(self) -> float:
+        """After ``done``, how long without a transition before the work is over: :data:`DRAIN_S`, or while a
+        batch is missing below an actor's newest, long enough for that actor to send it again. It does so
+        ``resend_after_s`` after it last sent it (looking a tenth of that late at most, on a status that
+        comes within ``status_every_s`` < ``resend_after_s``): at most 2 x ``resend_after_s`` after the
+        newer batch that showed the hole arrived. Without it a batch lost in a router outage in the run's
+        last seconds was missing from the final checkpoint set (seen once in CI: ``seq_gaps`` 1)."""
+        resend = self.svc.resend_after_s
+        if resend > 0 and self.replays.open_holes():
+            return 2 * resend + DRAIN_S
+        return DRAIN_S
 
     def stop(self) -> Turn:
         """The loop ends (done, or a signal): the last checkpoint set and status, and a summary line."""

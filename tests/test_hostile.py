@@ -21,7 +21,8 @@ from tests.test_service import check_complete_run, learner_counters, transitions
 
 ROOT = Path(__file__).resolve().parents[1]
 PER_CLASS = 10_000
-ITERATIONS = 130  # outlasts the load here, with room (it says so when it does not)
+ITERATIONS = 300  # outlasts the load here, with room (it says so when it does not): 130 ran out in CI once
+# the learners got faster (44 s of load, the run at its end 46 s from launch)
 
 
 HOSTILE: Any = importlib.import_module("bench.hostile")  # (bench/ is a namespace package beside tests/)

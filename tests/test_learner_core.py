@@ -189,3 +189,42 @@ def test_the_work_is_over_once_done_nothing_is_owed_or_queued_and_no_batch_came_
     assert core.work(late + DRAIN_S + 0.2, 0).finished and core.idle()
     last = core.stop()
     assert last.checkpoint and last.status and last.logs[0].startswith("stopping: 8 transitions ingested")
+
+
+def test_done_waits_for_a_batch_lost_below_an_actors_newest_as_long_as_its_actor_takes_to_resend_it() -> None:
+    """A router outage in a run's last seconds lost a batch: its actor sends it again ``resend_after_s``
+    after it sent it, so the learner must not end (and write its final checkpoint set) after DRAIN_S."""
+    core = core_of("protagonist", "protagonist.learning_starts=0", "service.resend_after_s=5")
+    core.start(T0)
+    for seq in (0, 2):  # seq 1 lost in transit
+        msg, data = batch("a0", seq, 4)
+        core.ingest(msg, data, T0)
+    core.phase_applied(announcement("done", seq=5))
+    late = T0 + RESTARTED_DRAIN_S
+    assert core.drain_s() == 2 * 5 + DRAIN_S
+    assert not core.work(late + DRAIN_S + 0.1, 0).finished  # the hole: its actor has not resent it yet
+    assert not core.work(T0 + 2 * 5 + DRAIN_S - 0.1, 0).finished
+    assert core.work(T0 + 2 * 5 + DRAIN_S + 0.1, 0).finished  # bounded: an actor gone for good
+    msg, data = batch("a0", 1, 4)
+    core.ingest(msg, data, late)  # resent: the hole is filled, and DRAIN_S of quiet is enough again
+    assert core.drain_s() == DRAIN_S and core.counters.seq_gaps == 0
+    assert not core.work(late + DRAIN_S - 0.1, 0).finished
+    assert core.work(late + DRAIN_S + 0.1, 0).finished
+    again = core_of("protagonist", "protagonist.learning_starts=0", "service.resend_after_s=0")
+    for seq in (0, 2):
+        msg, data = batch("a0", seq, 4)
+        again.ingest(msg, data, T0)
+    assert again.drain_s() == DRAIN_S  # no resending: nothing to wait for
+
+
+def test_only_a_hole_in_an_actors_newest_stream_is_open() -> None:
+    from services.guard import SeqSeen
+    seen = SeqSeen()
+    assert not seen.open_holes()
+    seen.first_time("a0", 0, b"x")
+    seen.first_time("a0", 2, b"y")
+    assert seen.open_holes() and seen.holes() == 1
+    seen.first_time("a0", seq_start(T0), b"z")  # the actor restarted: its old stream's hole is closed for good
+    assert not seen.open_holes() and seen.holes() == 1
+    seen.first_time("a0", seq_start(T0) + 2, b"w")
+    assert seen.open_holes()
