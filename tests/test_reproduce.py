@@ -161,6 +161,7 @@ def test_the_disentangling_runs_have_the_budget_and_the_training_escapes(tmp_pat
         assert cfg["protagonist"]["demonstrations"] == {"source": "escapes",
                                                          "fraction": DISENTANGLE_BUDGET["demonstrations"]}
         assert cfg["adversary"]["demonstrations"] is None
+        assert cfg["env"]["kwargs"]["horizon"] == DISENTANGLE_BUDGET["horizon"]
 
 
 @pytest.mark.slow

@@ -475,7 +475,8 @@ def _disentangle_report(out: Path, spec: Any, done: list[Any], mean_se: Any) -> 
     from common.arl.reproduce import DISENTANGLE_BUDGET, PAPER_DISENTANGLE, TRIALS
 
     lines = [f"Budget per run: {spec.episodes} episodes, {DISENTANGLE_BUDGET['updates_per_step']} SAC updates per "
-             "env step of the learning role (the paper: 10,000 episodes x 5 updates per step, days on this "
+             f"env step of the learning role, episodes of at most {int(DISENTANGLE_BUDGET['horizon'])} steps "
+             "(the paper: 10,000 episodes x 5 updates per step, days on this "
              f"CPU), {DISENTANGLE_BUDGET['demonstrations']:.0%} of every protagonist minibatch from the planner's "
              "escapes of the 4 training starts (an extension: protagonist.demonstrations). "
              "*Train*: success over the last 100 training episodes of the protagonist's phases (starts "

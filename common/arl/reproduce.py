@@ -58,8 +58,14 @@ MAZE_EPISODES = 4_000
 PAPER_MAZE = {"SAC": 0.27, "RA": 0.28, "ASAC10": 0.56, "ASAC100": 0.51, "ASAC1000": 0.59}
 """The paper's Table III success rates (after 10,000 episodes, its own maze), as docs/results.md quotes them."""
 
-DISENTANGLE_BUDGET: dict[str, float] = {"episodes": 2_000, "updates_per_step": 5.0, "demonstrations": 0.1}
+DISENTANGLE_BUDGET: dict[str, float] = {"episodes": 2_000, "updates_per_step": 5.0, "demonstrations": 0.1,
+                                         "horizon": 200}
 """The disentangling table's CPU budget per run; the paper's: 10,000 episodes x 5 updates per env step.
+
+``horizon``: the env's steps per episode (``env.kwargs.horizon``; the env's default is 100, the paper gives
+none). The learnt ways out are slower than the planner's 39-43 steps: at 100 steps, 18-26 % of the test
+trials cleared the O and 4-8 % succeeded; at 200, SAC's and ASAC10 ``H_A`` = 1's test success rose 2.3-2.8x
+(docs/results.md, *A longer horizon*, 5 seeds each).
 
 ``demonstrations``: the share of every protagonist minibatch drawn from the planner's escapes of the 4
 training starts (``protagonist.demonstrations.fraction``, an extension: docs/algorithm.md; never the test
@@ -187,7 +193,8 @@ class SetSpec:
                 if self.table == "disentangle":
                     sets += [f"protagonist.updates_per_step={DISENTANGLE_BUDGET['updates_per_step']}",
                              f"adversary.updates_per_step={DISENTANGLE_BUDGET['updates_per_step']}",
-                             f"protagonist.demonstrations.fraction={DISENTANGLE_BUDGET['demonstrations']}"]
+                             f"protagonist.demonstrations.fraction={DISENTANGLE_BUDGET['demonstrations']}",
+                             f"env.kwargs.horizon={int(DISENTANGLE_BUDGET['horizon'])}"]
                 sets += [f"env.kwargs.layout={layout}"] if layout else []
                 for seed in self.seeds:
                     where = out / layout / f"{name}-seed{seed}" if layout else out / f"{name}-seed{seed}"
