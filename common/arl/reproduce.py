@@ -76,9 +76,9 @@ give SAC and ASAC10 nonzero training and test success (measured first under the 
 with the settled one; unstable across seeds: the critic overestimates, see there).
 
 Cost, measured 2026-12-15 with the settled action cost, ``arl reproduce disentangle --train --jobs 2
---seeds 0 1 2 3 4`` on the 2-core machine beside other jobs (load average 3-5.8): a run took 44-788 s
-(SAC 187-788, its episodes growing as it learns to survive), the 20 runs 42 min, trials included. Each
-run's resolved ``config.yaml`` holds the budget."""
+--seeds 0 1 2 3 4`` on the 2-core machine (load average 1.3-3.7): a run took 15-696 s (SAC 224-696, its
+episodes growing as it learns to survive), the 20 runs 31 min, trials included (at 100 steps, beside
+other jobs: 42 min). Each run's resolved ``config.yaml`` holds the budget."""
 
 PAPER_DISENTANGLE = {"SAC": (0.905, 0.170), "ASAC10-H1": (0.881, 0.397), "ASAC10-H5": (0.800, 0.226)}
 """The paper's simulated disentangling table: success on the training set and on the test set (10 runs,
