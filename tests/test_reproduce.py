@@ -144,7 +144,8 @@ def test_the_maze_table_has_the_papers_methods_with_equal_budgets() -> None:
 
 def test_the_disentangling_runs_have_the_budget_and_the_training_escapes(tmp_path: Path) -> None:
     """Every run of the disentangling table resolves to DISENTANGLE_BUDGET: its episodes, updates per step
-    for both roles, its episodes' horizon, and the protagonist's demonstrations (the training starts' escapes, an extension)."""
+    for both roles, its episodes' horizon, and the protagonist's demonstrations (the training starts'
+    escapes, an extension)."""
     from common.arl.reproduce import DISENTANGLE_BUDGET, DISENTANGLE_METHODS, SetSpec, wanted_config
 
     spec = SetSpec(table="disentangle", seeds=[0], episodes=int(DISENTANGLE_BUDGET["episodes"]),
