@@ -21,8 +21,9 @@ from tests.test_service import check_complete_run, learner_counters, transitions
 
 ROOT = Path(__file__).resolve().parents[1]
 PER_CLASS = 10_000
-ITERATIONS = 300  # outlasts the load here, with room (it says so when it does not): 130 ran out in CI once
-# the learners got faster (44 s of load, the run at its end 46 s from launch)
+ITERATIONS = 600  # outlasts the load here, with room (it says so when it does not). 130 ran out in CI once
+# the learners got faster (44 s of load, the run at its end 46 s from launch); 300 ran out once in 4 runs
+# (a load of 104 s; the others 34-41 s, at iteration 120-148 when it ended: ~0.3 s an iteration)
 
 
 HOSTILE: Any = importlib.import_module("bench.hostile")  # (bench/ is a namespace package beside tests/)
