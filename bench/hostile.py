@@ -661,7 +661,7 @@ def hostile_load(out: Path, per_class: int = PER_CLASS, iterations: int = 200, o
         state = json.loads((out / "coordinator_state.json").read_text())
         show(f"hostile: the load took {load_s:.1f} s ({time.monotonic() - t0:.1f} s from launch); the run was at "
              f"iteration {state['clock']['iteration']} of {iterations}")
-        text, _ = launcher.communicate(timeout=300)
+        text, _ = launcher.communicate(timeout=450)
     finally:
         if launcher.poll() is None:  # an error above: stop the run (by its own PID)
             launcher.send_signal(signal.SIGINT)
