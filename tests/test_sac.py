@@ -509,8 +509,9 @@ def test_unscriptable_update_runs_unscripted(monkeypatch: pytest.MonkeyPatch) ->
     def refuse(fn: object) -> None:
         raise RuntimeError("no TorchScript here")
 
+    has_script = hasattr(torch.jit, "script")  # torch 2.16 has none: every fast_impl: script runs unscripted
     monkeypatch.setattr(scripted, "_SCRIPTED", [])
-    monkeypatch.setattr(torch.jit, "script", refuse)
+    monkeypatch.setattr(torch.jit, "script", refuse, raising=False)
     with pytest.warns(RuntimeWarning, match="no TorchScript here"):
         assert scripted.scripted_sac_steps() is scripted.sac_steps
     batch = random_batch(64, seed=2)
@@ -520,7 +521,8 @@ def test_unscriptable_update_runs_unscripted(monkeypatch: pytest.MonkeyPatch) ->
     reference = SACAgent(OBS, ACT, SACConfig(hidden=[16, 8], fast_impl="script"), seed=5)
     assert reference.update(batch, n_updates=2) == pytest.approx(metrics, rel=1e-6, abs=1e-7)
     assert unscripted._script_args is not None and unscripted._script_args[0] is scripted.sac_steps
-    assert reference._script_args is not None and reference._script_args[0] is not scripted.sac_steps
+    assert reference._script_args is not None
+    assert (reference._script_args[0] is not scripted.sac_steps) == has_script
     assert torch.allclose(unscripted.flat_params, reference.flat_params, rtol=1e-6, atol=1e-7)
 
 

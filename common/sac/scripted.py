@@ -283,9 +283,12 @@ def scripted_sac_steps() -> Any:
     with _LOCK:
         if not _SCRIPTED:
             try:
-                with warnings.catch_warnings():  # torch.jit.script is deprecated in favour of torch.compile,
-                    warnings.simplefilter("ignore", FutureWarning)  # which needs a C++ compiler: see above
-                    _SCRIPTED.append(torch.jit.script(sac_steps))
+                script = getattr(torch.jit, "script", None)  # deprecated for torch.compile; gone in torch 2.16
+                if script is None:
+                    raise RuntimeError(f"torch {torch.__version__} has no torch.jit.script")
+                with warnings.catch_warnings():  # torch.compile needs a C++ compiler: see above
+                    warnings.simplefilter("ignore", FutureWarning)
+                    _SCRIPTED.append(script(sac_steps))
             except Exception as exc:  # any failure to script means: run it unscripted
                 warnings.warn(
                     f"sac fast_impl: script: torch.jit.script failed, running the update unscripted: {exc}",
