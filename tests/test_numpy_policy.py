@@ -67,7 +67,12 @@ def test_distribution_matches_torch_including_the_log_std_clip() -> None:
     with torch.no_grad():
         t_mean, t_log_std = agent.actor.distribution(torch.from_numpy(obs))
     assert log_std.min() == LOG_STD_MIN and log_std.max() == LOG_STD_MAX
-    np.testing.assert_allclose(mean, t_mean.numpy(), rtol=1e-5, atol=1e-3)  # values of order 100
+    # The means reach 5.6e5 here (weights x 60), and some are small differences of such terms: a float32
+    # result is exact to ~1e-7 of the terms' scale, not of its own value, so the tolerance follows the
+    # largest mean (numpy 2.4 / torch 2.16 differ by up to 0.06, and by 0.02 on a mean of 484, where atol
+    # was 1e-3).
+    scale = float(np.abs(t_mean.numpy()).max())
+    np.testing.assert_allclose(mean, t_mean.numpy(), rtol=1e-5, atol=1e-6 * scale)
     np.testing.assert_allclose(log_std, t_log_std.numpy(), rtol=1e-5, atol=1e-3)
 
 
