@@ -3,8 +3,8 @@
 The core (``state.py``) holds the phase clock, membership, tickets, credits, leases, evaluation rounds
 and counts, and decides everything; it sees no Zenoh, no thread and no clock. This loop is the wiring:
 the Zenoh callbacks decode-or-drop what arrives; episode reports and liveliness changes are queued for
-the loop, which ticks every ~20 ms (``receive -> core -> publish``; a backlog of reports is worked off in
-turns of at most :data:`TURN_S`, each followed by the tick); the queryables (phase, weights for late
+the loop, which ticks every ~20 ms and at once when a report arrives (``receive -> core -> publish``; a
+backlog of reports is worked off in turns of at most :data:`TURN_S`, each followed by the tick); the queryables (phase, weights for late
 joiners, tickets, status) answer from the core under one lock, which no turn holds for long. What the
 core decides is carried out by :meth:`CoordinatorNode.carry_out`: log lines, ``metrics.jsonl`` (and
 TensorBoard), announcements on ``phase``, ``evaluations.json``, ``coordinator_state.json``.
@@ -90,8 +90,9 @@ def run(args: ServiceArgs) -> int:
                 if code is not None:
                     exit_code = code
                     break
-                if not backlog:
-                    time.sleep(TICK_S)
+                if not backlog:  # until the next tick, or a report (its actor waits for the next ticket)
+                    node.wake.wait(TICK_S)
+                    node.wake.clear()
             node.finish()
         finally:
             node.close()
@@ -142,6 +143,8 @@ class CoordinatorNode:
             self.carry_out(core.resume(json.loads(self.state_path.read_text()), evaluations))
         self.nets = network_shapes(cfg, self.obs_dim, act_dim)
         self.reports: queue.Queue[EpisodeReport] = queue.Queue()
+        self.wake = threading.Event()
+        """Set by a report: the loop works it off at once, not at its next tick."""
         self.membership: queue.Queue[tuple[zenoh.SampleKind, str]] = queue.Queue()
         self.every_flush = Every(1.0)
 
@@ -162,6 +165,7 @@ class CoordinatorNode:
             self.drops.add("wrong_sender")
             return
         self.reports.put(msg)
+        self.wake.set()
 
     def on_learner_status(self, sample: zenoh.Sample) -> None:
         msg = decode_or_drop(sample.payload.to_bytes(), self.shape, Status, self.drops)

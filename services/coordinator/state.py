@@ -450,6 +450,11 @@ class CoordinatorState:
                 self._open_eval(now)
             self._issue_tickets()  # none while evaluating
             self._announce(now)  # at once: actors tag their next steps with the new phase
+        elif counted and (self._issue_tickets() | self._grant()):
+            # The actor's next ticket of the phase, and the credit to step it, at once: waiting for the tick
+            # (tickets, then credit at the tick after) was ~44 ms of the ~48 ms between two episodes of one
+            # actor in `arl run configs/maze.yaml` (an episode's own steps: ~4 ms).
+            self._announce(now)
         # At every count (a restart resumes from it); an uncounted report's totals and metrics line go
         # with the next state file (a resume truncates the lines after it). A state file (and its fsync)
         # per report was 3.6 ms of the 3.7 ms an uncounted report cost (decoded, counted, its metrics
@@ -505,7 +510,9 @@ class CoordinatorState:
             self.learner_progress_at.setdefault(name, now)
         expired = self._leases(dt, now)
         expired |= self._readmit()
-        if self._grant() | self._issue_tickets() or expired or now >= self.next_announce:
+        # tickets first: an actor given one now is a holder for the grant (else its credit is cut back
+        # to what it used, and it waits for the next tick's grant before its first step)
+        if self._issue_tickets() | self._grant() or expired or now >= self.next_announce:
             self._announce(now)
         self._run_eval(now)
         if now >= self.next_progress:
