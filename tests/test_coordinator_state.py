@@ -198,15 +198,38 @@ def test_a_liveliness_flap_gives_up_the_tickets_and_keeps_the_credit() -> None:
     assert dict(sim.core.counts) == sim.expected()
 
 
+def test_a_report_gets_its_actor_the_next_ticket_and_credit_at_once() -> None:
+    """No tick between an actor's episodes: the report that frees its ticket announces its next one, with
+    the credit to step it (it waited for two ticks before, ~44 ms of the ~48 ms between two episodes of
+    one actor in `arl run configs/maze.yaml`)."""
+    sim = Sim("service.max_lag_steps=64")  # 4 episodes a phase: one ticket each, two still to give
+    sim.ingested = 0
+    sim.tick()
+    first = sim.ids("actor-0")
+    assert len(first) == 1 and sim.core.credits["actor-0"] > 0
+    sim.ingested = 8  # its steps reached the learners
+    announced = sim.core.seq
+    sim.episode("actor-0", steps=8)
+    assert sim.core.seq == announced + 1  # announced by the report itself
+    nxt = sim.ids("actor-0")
+    assert len(nxt) == 1 and nxt != first
+    assert sim.core.credits["actor-0"] > sim.steps["actor-0"]  # credit for the new ticket's steps, too
+    assert sum(sim.core.credits.values()) <= sim.ingested + 64
+    sim.work(("actor-0", "actor-1"))
+    assert dict(sim.core.counts) == sim.expected()
+
+
 def test_an_idle_actor_gives_back_the_credit_the_last_ticket_holder_needs() -> None:
     """The stall once seen: an actor with no ticket held credit, and the actor with the phase's last
-    ticket waited below the grant threshold for good."""
-    sim = Sim("service.max_lag_steps=64")
+    ticket waited below the grant threshold for good. Two episodes a phase: the second is actor-1's, so
+    actor-0 has no ticket to get after its one."""
+    sim = Sim("service.max_lag_steps=64", "arl.adversary_episodes=2")
     sim.ingested = 0  # the learners have ingested nothing yet: the pool is max_lag_steps
     sim.tick()
     sim.tick()
     assert sim.core.credits == {"actor-0": 32, "actor-1": 32}
-    sim.episode("actor-0", steps=1)  # done with 1 step of its 32: idle until its next ticket
+    sim.episode("actor-0", steps=1)  # done with 1 step of its 32: idle, the phase has no ticket left for it
+    assert sim.core.outstanding("actor-0") == 0
     sim.tick()
     # Its unused credit went back to the pool, and to the actor that holds a ticket: without that, the
     # pool would be empty (64 of 64 given) and actor-1 would wait at 32 for as long as actor-0 idles.

@@ -397,12 +397,16 @@ def test_a_router_killed_mid_episode_of_a_hardware_actor_loses_nothing_it_collec
     while the router is gone, and the actor sends them again once its learner's status shows them missing.
     The run completes with exact counts, and the replay holds every transition the hardware actor (and
     the sim one) sent, once, no seq gap left. (The robot holding within a control period when the router
-    dies: test_watchdog_both_ways_and_the_robot_holds_within_a_period_when_the_router_dies.)"""
+    dies: test_watchdog_both_ways_and_the_robot_holds_within_a_period_when_the_router_dies.) 4 iterations:
+    since an actor gets its next ticket with its report, the sim actor runs most of a phase's episodes, and
+    in 2 iterations the hardware actor's protagonist episodes (0.4 s each) were once all over before the
+    status polling saw one step."""
     from tests.test_service import Stepping, resent, run_with_router_restart
 
     out = tmp_path / "run"
     with Stepping("hw-actor-0", "protagonist") as stepping:
-        proc = run_with_router_restart(out, SMOKE, [], 2, outage_s=1.5, phases=("protagonist",), ready=stepping)
+        proc = run_with_router_restart(out, SMOKE, ["arl.iterations=4"], 2, outage_s=1.5, phases=("protagonist",),
+                                       ready=stepping)
     _check_robot_run(out, proc)
     hw_log = (out / "logs" / "hw-actor-0.log").read_text()
     assert "stale_state" in hw_log, hw_log[-3000:]  # the link loss ended its episode
