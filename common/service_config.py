@@ -60,6 +60,11 @@ class RobotConfig:
         reported apart from the sim evaluation (``hardware_evaluations.json``, ``summary.json``).
     reset_timeout_s:
         Longest the hardware actor waits for a reset (and the operator) before giving the episode up.
+    join_timeout_s:
+        How long, from the coordinator's start, the run waits for the ``hardware_actors`` it declares before
+        it gives the phases of ``phases`` to the simulated actors alone (0: no wait). Until they are there
+        no ticket of those phases is issued: the simulated actors would otherwise run them all while the
+        robot comes up (~3 s), and the robot would take no episode.
     auto_confirm_s:
         The simulated robot only: a stand-in operator confirms each reset this long after the arm got
         there (null: wait for a person: ``arl operator`` or a :class:`ResetConfirm`).
@@ -81,6 +86,7 @@ class RobotConfig:
     workspace_high: list[float] = field(default_factory=lambda: [1.0, 0.7, 1.3])
     reset_speed: float = 0.8
     reset_timeout_s: float = 120.0
+    join_timeout_s: float = 60.0
     eval_episodes: int = 0
     auto_confirm_s: float | None = None
 
@@ -109,6 +115,8 @@ class RobotConfig:
             errors.append("workspace_low/workspace_high: 3 numbers each (x, y, z in m)")
         elif any(lo >= hi for lo, hi in zip(self.workspace_low, self.workspace_high, strict=True)):
             errors.append("workspace_low: must be below workspace_high on every axis")
+        if not 0.0 <= self.join_timeout_s <= 3600.0:
+            errors.append(f"join_timeout_s: must be in [0, 3600], got {self.join_timeout_s}")
         if self.eval_episodes < 0:
             errors.append(f"eval_episodes: must be 0 or more, got {self.eval_episodes}")
         if self.auto_confirm_s is not None and self.auto_confirm_s < 0:

@@ -219,6 +219,55 @@ def test_a_report_gets_its_actor_the_next_ticket_and_credit_at_once() -> None:
     assert dict(sim.core.counts) == sim.expected()
 
 
+ROBOT = ("service.robot.hardware_actors=1", "service.robot.phases=[protagonist]", "service.robot.join_timeout_s=30")
+
+
+def _to_phase(sim: Sim, phase: str, actor: str = "actor-0") -> None:
+    """Let ``actor`` run its tickets until the clock is at ``phase``."""
+    for _ in range(200):
+        if sim.core.clock.phase == phase:
+            return
+        sim.tick()
+        for ticket in sim.ids(actor):
+            sim.episode(actor, ticket)
+    raise AssertionError(f"never reached {phase}: {sim.core.status(sim.now).counters}")
+
+
+def test_the_robots_phases_wait_for_the_hardware_actor_the_config_declares() -> None:
+    """A simulated actor runs the adversary phase (the robot takes none), but no protagonist ticket is
+    issued until the declared hardware actor is admitted; then both get tickets. Without the wait, a fast
+    simulated actor ran every phase before the robot was up (~3 s) and the robot took no episode."""
+    sim = Sim(*ROBOT, actors=("actor-0",))
+    _to_phase(sim, "protagonist")
+    for _ in range(5):
+        sim.tick()
+    assert sim.core.outstanding("actor-0") == 0 and sim.core.clock.episodes_in_phase == 0
+    assert any("waiting for the robot: 0 of 1" in n for n in sim.core.notices(sim.now))
+    sim.feed(sim.core.member_joined("hardware", "hw-actor-0", sim.now))  # its marker, before its token
+    sim.tick()
+    assert sim.core.outstanding("actor-0") == 0  # a marker alone is not an admitted actor
+    sim.join("hw-actor-0")
+    sim.tick()
+    assert sim.core.outstanding("hw-actor-0") == 1 and sim.core.outstanding("actor-0") == 1
+    assert any("robot: 1 hardware actor(s) here" in line for line in sim.logs)
+    assert not sim.core.notices(sim.now)
+    sim.work(("actor-0", "hw-actor-0"))
+    assert dict(sim.core.counts) == sim.expected()
+
+
+def test_without_its_hardware_actor_the_robots_phases_go_on_after_the_join_timeout() -> None:
+    sim = Sim(*ROBOT, actors=("actor-0",))
+    _to_phase(sim, "protagonist")
+    while sim.now < 1000.0 + 29.0:
+        sim.tick(dt=1.0)
+        assert sim.core.outstanding("actor-0") == 0
+    sim.tick(dt=1.5)
+    assert sim.core.outstanding("actor-0") == 1
+    assert any("0 of 1 hardware actor(s) after 30 s" in line for line in sim.logs)
+    sim.work(("actor-0",))
+    assert dict(sim.core.counts) == sim.expected()
+
+
 def test_an_idle_actor_gives_back_the_credit_the_last_ticket_holder_needs() -> None:
     """The stall once seen: an actor with no ticket held credit, and the actor with the phase's last
     ticket waited below the grant threshold for good. Two episodes a phase: the second is actor-1's, so

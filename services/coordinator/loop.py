@@ -3,11 +3,12 @@
 The core (``state.py``) holds the phase clock, membership, tickets, credits, leases, evaluation rounds
 and counts, and decides everything; it sees no Zenoh, no thread and no clock. This loop is the wiring:
 the Zenoh callbacks decode-or-drop what arrives; episode reports and liveliness changes are queued for
-the loop, which ticks every ~20 ms and at once when a report arrives (``receive -> core -> publish``; a
-backlog of reports is worked off in turns of at most :data:`TURN_S`, each followed by the tick); the queryables (phase, weights for late
-joiners, tickets, status) answer from the core under one lock, which no turn holds for long. What the
-core decides is carried out by :meth:`CoordinatorNode.carry_out`: log lines, ``metrics.jsonl`` (and
-TensorBoard), announcements on ``phase``, ``evaluations.json``, ``coordinator_state.json``.
+the loop, which ticks every ~20 ms and at once when a report arrives (``receive -> core -> publish``;
+a backlog of reports is worked off in turns of at most :data:`TURN_S`, each followed by the tick); the
+queryables (phase, weights for late joiners, tickets, status) answer from the core under one lock,
+which no turn holds for long. What the core decides is carried out by :meth:`CoordinatorNode.carry_out`:
+log lines, ``metrics.jsonl`` (and TensorBoard), announcements on ``phase``, ``evaluations.json``,
+``coordinator_state.json``.
 :class:`CoordinatorNode` holds the adapter's state and callbacks; :func:`run` declares them on the
 session and runs the loop.
 

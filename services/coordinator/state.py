@@ -254,6 +254,8 @@ class CoordinatorState:
         self.weights: dict[str, tuple[int, bytes, Weights]] = {}  # key -> (version, raw bytes, decoded)
         self.hardware: set[str] = set()  # actors on a robot (alive/hardware/<id>, docs/robot.md)
         self.hardware_evals: list[HardwareEval] = []  # their evaluation episodes, apart from the sim rounds
+        # Until when the robot's phases wait for the hardware actors the config declares (None: they do not)
+        self.robot_wait_until: float | None = None
         # --- liveness ------------------------------------------------------------------------------------
         self.idle: dict[str, float] = {}  # actor -> lease time held without progress
         self.holding: set[str] = set()  # actors that held work at the last tick
@@ -323,12 +325,19 @@ class CoordinatorState:
                   f"{self.arl.protagonist_episodes} episodes")
         if self.clock.done and not self.evaluations and self.active is None:
             self._open_eval(now, force=True)
+        robot = self.svc.robot
+        if robot.hardware_actors and robot.join_timeout_s > 0 and not self.clock.done:
+            self.robot_wait_until = now + robot.join_timeout_s
+            self._log(f"waiting up to {robot.join_timeout_s:g} s for {robot.hardware_actors} hardware actor(s) "
+                      f"before the phases {', '.join(robot.phases)}")
+            self._waiting_for_robot(now)
         self._announce(now)
         return self._take()
 
     def member_joined(self, service: str, process_id: str, now: float) -> Decisions:
         if service == "hardware":  # a marker beside an actor's token: that actor steps a robot
             self.hardware.add(process_id)
+            self._waiting_for_robot(now)
             return self._take()
         self.live.setdefault(service, set()).add(process_id)
         if service == "actor" and process_id in self.gone:
@@ -347,6 +356,8 @@ class CoordinatorState:
         elif service == "actor" and process_id not in self.credits:
             self.credits[process_id] = 0
             self.idle[process_id] = 0.0
+        if service == "actor":
+            self._waiting_for_robot(now)
         self._log(f"joined: {service} {process_id}")
         self._metric("membership", event="join", service=service, process_id=process_id)
         return self._take()
@@ -510,6 +521,7 @@ class CoordinatorState:
             self.learner_progress_at.setdefault(name, now)
         expired = self._leases(dt, now)
         expired |= self._readmit()
+        self._waiting_for_robot(now)
         # tickets first: an actor given one now is a holder for the grant (else its credit is cut back
         # to what it used, and it waits for the next tick's grant before its first step)
         if self._issue_tickets() | self._grant() or expired or now >= self.next_announce:
@@ -579,6 +591,11 @@ class CoordinatorState:
         if self.clock.done:
             return []
         out = []
+        if self.robot_wait_until is not None:
+            robot = self.svc.robot
+            out.append(f"waiting for the robot: {len(self.hardware & self.credits.keys())} of "
+                       f"{robot.hardware_actors} hardware actor(s) here, {self.robot_wait_until - now:.0f} s "
+                       f"left (robot.join_timeout_s)")
         for name in self.learners:
             since = self.learner_progress_at.get(name)
             if since is None or now - since < self.svc.learner_stall_s:
@@ -632,6 +649,8 @@ class CoordinatorState:
         if self.svc.free_running or self.clock.done or not eligible or self.active is not None:
             return False
         clock = self.clock
+        if self.robot_wait_until is not None and clock.phase in self.svc.robot.phases:
+            return False  # the robot's phases wait for its hardware actors (robot.join_timeout_s at most)
         free = clock.quota - clock.episodes_in_phase - sum(self.outstanding(a) for a in self.credits)
         given = False
         while free > 0:
@@ -648,6 +667,25 @@ class CoordinatorState:
             given = True
             self._out.persist = True  # the state file holds every ticket issued (see resume)
         return given
+
+    def _waiting_for_robot(self, now: float) -> bool:
+        """Whether the robot's phases still wait for the hardware actors the config declares: until as many
+        are admitted (a ``hardware`` marker and an actor token), or ``robot.join_timeout_s`` after the start.
+        Once over, the wait does not come back (a hardware actor that leaves later is not waited for)."""
+        if self.robot_wait_until is None:
+            return False
+        robot = self.svc.robot
+        here = len(self.hardware & self.credits.keys())
+        if here >= robot.hardware_actors:
+            self._log(f"robot: {here} hardware actor(s) here; the phases {', '.join(robot.phases)} go on")
+        elif now >= self.robot_wait_until:
+            self._log(f"robot: {here} of {robot.hardware_actors} hardware actor(s) after "
+                      f"{robot.join_timeout_s:g} s (robot.join_timeout_s); the simulated actors run the "
+                      f"phases {', '.join(robot.phases)} alone")
+        else:
+            return True
+        self.robot_wait_until = None
+        return False
 
     def _learners_ready(self) -> bool:
         return all(self.live.get(n) for n in self.learners) and all(n in self.learner_status for n in self.learners)
