@@ -219,6 +219,27 @@ def test_a_report_gets_its_actor_the_next_ticket_and_credit_at_once() -> None:
     assert dict(sim.core.counts) == sim.expected()
 
 
+def test_the_report_that_ends_a_phase_gets_the_next_phases_tickets_and_credit_at_once() -> None:
+    """The same at a phase change (400 of them in `arl run configs/maze.yaml`): the new phase's tickets,
+    and credit beyond the steps each holder has taken, in the announcement of the report that ends the
+    phase (the credit used to wait for the next tick)."""
+    sim = Sim("service.max_lag_steps=64", "arl.adversary_episodes=2")
+    sim.ingested = 0  # the pool is max_lag_steps: 32 each
+    sim.tick()
+    sim.episode("actor-0", steps=32)  # all of its credit
+    sim.ingested = 64  # the learners took its steps and actor-1's
+    sim.learners_report()
+    seq = sim.core.seq
+    sim.episode("actor-1", steps=32)  # the adversary phase ends here
+    assert sim.core.clock.phase == "protagonist" and sim.core.seq == seq + 1
+    for actor in ("actor-0", "actor-1"):
+        assert sim.core.outstanding(actor) == 1
+        assert sim.core.credits[actor] > sim.steps[actor]  # it may step its new ticket now
+    assert sum(sim.core.credits.values()) <= 2 * sim.ingested + 64  # what the two learners took, + the lag
+    sim.work(("actor-0", "actor-1"))
+    assert dict(sim.core.counts) == sim.expected()
+
+
 ROBOT = ("service.robot.hardware_actors=1", "service.robot.phases=[protagonist]", "service.robot.join_timeout_s=30")
 
 

@@ -460,6 +460,7 @@ class CoordinatorState:
             if clock.done or (clock.phase == ADVERSARY or arl.adversary_episodes == 0):
                 self._open_eval(now)
             self._issue_tickets()  # none while evaluating
+            self._grant()  # and the credit to step them (as below)
             self._announce(now)  # at once: actors tag their next steps with the new phase
         elif counted and (self._issue_tickets() | self._grant()):
             # The actor's next ticket of the phase, and the credit to step it, at once: waiting for the tick
