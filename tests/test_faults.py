@@ -129,13 +129,14 @@ def test_the_coordinator_state_never_counts_a_metrics_line_a_crash_lost(tmp_path
     they went; a resume drops lines written after it (a crash between the two writes)."""
     from types import SimpleNamespace
 
-    from services.coordinator.loop import _persist, _truncate_metrics
+    from services.coordinator.loop import _state_record, _truncate_metrics
+    from services.runtime import write_json_atomic
 
     state, path = tmp_path / "coordinator_state.json", tmp_path / "metrics.jsonl"
     core = SimpleNamespace(snapshot=lambda: {"clock": {"phase": "adversary"}})
     with path.open("a") as metrics:
         metrics.write('{"kind": "episode", "counted": true}\n')  # still in the buffer: a SIGKILL would lose it
-        _persist(state, core, metrics)  # type: ignore[arg-type]
+        write_json_atomic(state, _state_record(core, metrics))  # type: ignore[arg-type]
         assert json.loads(state.read_text())["metrics_bytes"] == path.stat().st_size > 0  # flushed first
         metrics.write('{"kind": "episode", "counted": true, "after": "the state"}\n')
     _truncate_metrics(path, json.loads(state.read_text())["metrics_bytes"])

@@ -133,6 +133,7 @@ class CoordinatorNode:
         if self.state_path.is_file():
             _truncate_metrics(run_dir / "metrics.jsonl", json.loads(self.state_path.read_text()).get("metrics_bytes"))
         self.metrics = (run_dir / "metrics.jsonl").open("a")
+        self.state_due: dict[str, Any] | None = None  # the state file to write at the end of the turn
         self.board = Board(run_dir / "tensorboard")
         self.announced: bytes | None = None  # what the phase queryable answers: the last announcement
         self.phase_pub: Any = None  # declared once the session is open; announcements before are only held
@@ -224,6 +225,7 @@ class CoordinatorNode:
     def start(self) -> None:
         with self.lock:
             self.carry_out(self.core.start(time.time()))
+        self.write_state()
 
     def turn(self) -> tuple[bool, int | None]:
         """Membership changes, a turn of queued reports (at most :data:`TURN_S`), the tick: whether reports
@@ -243,6 +245,7 @@ class CoordinatorNode:
             self.carry_out(core.tick(time.time()))  # (a report that changes the phase announces it at once)
             code = core.exit_code(time.time())
             self.carry_out(core.take())
+        self.write_state()
         if self.every_flush():
             self.metrics.flush()
         return backlog, code
@@ -254,8 +257,9 @@ class CoordinatorNode:
             if core.finished:
                 finish(self.run_dir, self.cfg, core.evaluations, core.totals, core.counts, self.eval_env, self.say,
                        core.hardware_evals)
-            _persist(self.state_path, core, self.metrics)
+            self.persist()
             self.carry_out(core.announce(time.time()))
+        self.write_state()
 
     def close(self) -> None:
         self.metrics.close()
@@ -278,8 +282,19 @@ class CoordinatorNode:
             write_json_atomic(self.run_dir / "evaluations.json", [e.to_json() for e in core.evaluations])
         if d.hardware_evaluation:
             write_json_atomic(self.run_dir / "hardware_evaluations.json", [e.to_json() for e in core.hardware_evals])
-        if d.persist:
-            _persist(self.state_path, core, self.metrics)
+        if d.persist:  # written once the lock is released (write_state): the fsync holds no query up
+            self.persist()
+
+    def persist(self) -> None:
+        """Take the state to write (under the lock); :meth:`write_state` writes it."""
+        self.state_due = _state_record(self.core, self.metrics)
+
+    def write_state(self) -> None:
+        """The newest state the core asked to persist, if any: by the loop's thread, outside the lock (its
+        fsync, ~3.6 ms, had held every ticket query behind it, on each episode's path to the next)."""
+        due, self.state_due = self.state_due, None
+        if due is not None:
+            write_json_atomic(self.state_path, due, indent=None)
 
 
 def _work_off(q: queue.Queue[Any], handle: Any, budget_s: float) -> bool:
@@ -304,13 +319,12 @@ def _drain(q: queue.Queue[Any]) -> list[Any]:
             return out
 
 
-def _persist(state_path: Any, core: CoordinatorState, metrics: Any) -> None:
-    """The state file, and how far ``metrics.jsonl`` went with it: its lines are flushed first, so the state
-    never counts an episode whose line a crash lost (seen in the compose chaos test: the coordinator
-    SIGKILLed with a second of lines in its buffer)."""
+def _state_record(core: CoordinatorState, metrics: Any) -> dict[str, Any]:
+    """What the state file holds now, and how far ``metrics.jsonl`` went with it: its lines are flushed
+    first, so the state never counts an episode whose line a crash lost (seen in the compose chaos test:
+    the coordinator SIGKILLed with a second of lines in its buffer)."""
     metrics.flush()
-    write_json_atomic(state_path, {**core.snapshot(), "metrics_bytes": os.fstat(metrics.fileno()).st_size},
-                      indent=None)
+    return {**core.snapshot(), "metrics_bytes": os.fstat(metrics.fileno()).st_size}
 
 
 def _truncate_metrics(path: Any, size: Any) -> None:
