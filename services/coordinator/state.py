@@ -330,14 +330,12 @@ class CoordinatorState:
             self.robot_wait_until = now + robot.join_timeout_s
             self._log(f"waiting up to {robot.join_timeout_s:g} s for {robot.hardware_actors} hardware actor(s) "
                       f"before the phases {', '.join(robot.phases)}")
-            self._waiting_for_robot(now)
         self._announce(now)
         return self._take()
 
     def member_joined(self, service: str, process_id: str, now: float) -> Decisions:
         if service == "hardware":  # a marker beside an actor's token: that actor steps a robot
             self.hardware.add(process_id)
-            self._waiting_for_robot(now)
             return self._take()
         self.live.setdefault(service, set()).add(process_id)
         if service == "actor" and process_id in self.gone:
@@ -356,8 +354,6 @@ class CoordinatorState:
         elif service == "actor" and process_id not in self.credits:
             self.credits[process_id] = 0
             self.idle[process_id] = 0.0
-        if service == "actor":
-            self._waiting_for_robot(now)
         self._log(f"joined: {service} {process_id}")
         self._metric("membership", event="join", service=service, process_id=process_id)
         return self._take()
@@ -522,7 +518,7 @@ class CoordinatorState:
             self.learner_progress_at.setdefault(name, now)
         expired = self._leases(dt, now)
         expired |= self._readmit()
-        self._waiting_for_robot(now)
+        self._end_robot_wait(now)
         # tickets first: an actor given one now is a holder for the grant (else its credit is cut back
         # to what it used, and it waits for the next tick's grant before its first step)
         if self._issue_tickets() | self._grant() or expired or now >= self.next_announce:
@@ -594,7 +590,7 @@ class CoordinatorState:
         out = []
         if self.robot_wait_until is not None:
             robot = self.svc.robot
-            out.append(f"waiting for the robot: {len(self.hardware & self.credits.keys())} of "
+            out.append(f"waiting for the robot: {self._hardware_here()} of "
                        f"{robot.hardware_actors} hardware actor(s) here, {self.robot_wait_until - now:.0f} s "
                        f"left (robot.join_timeout_s)")
         for name in self.learners:
@@ -669,14 +665,18 @@ class CoordinatorState:
             self._out.persist = True  # the state file holds every ticket issued (see resume)
         return given
 
-    def _waiting_for_robot(self, now: float) -> bool:
-        """Whether the robot's phases still wait for the hardware actors the config declares: until as many
-        are admitted (a ``hardware`` marker and an actor token), or ``robot.join_timeout_s`` after the start.
-        Once over, the wait does not come back (a hardware actor that leaves later is not waited for)."""
+    def _hardware_here(self) -> int:
+        """Admitted hardware actors: a ``hardware`` marker and an actor token."""
+        return len(self.hardware & self.credits.keys())
+
+    def _end_robot_wait(self, now: float) -> None:
+        """At the tick: the robot's phases wait for the hardware actors the config declares until as many
+        are admitted, or ``robot.join_timeout_s`` after the start. Once over, the wait does not come back (a
+        hardware actor that leaves later is not waited for)."""
         if self.robot_wait_until is None:
-            return False
+            return
         robot = self.svc.robot
-        here = len(self.hardware & self.credits.keys())
+        here = self._hardware_here()
         if here >= robot.hardware_actors:
             self._log(f"robot: {here} hardware actor(s) here; the phases {', '.join(robot.phases)} go on")
         elif now >= self.robot_wait_until:
@@ -684,9 +684,8 @@ class CoordinatorState:
                       f"{robot.join_timeout_s:g} s (robot.join_timeout_s); the simulated actors run the "
                       f"phases {', '.join(robot.phases)} alone")
         else:
-            return True
+            return
         self.robot_wait_until = None
-        return False
 
     def _learners_ready(self) -> bool:
         return all(self.live.get(n) for n in self.learners) and all(n in self.learner_status for n in self.learners)
